@@ -1,0 +1,171 @@
+"""Train steps per second: the fused three-module step versus the modules stepped one by one.
+
+Fused: `dstacks_jax.train.make_fused_step` (one jitted program updating the observation
+diffusion, reward transformer and action transformer; `--steps_per_call` steps per call).
+Sequential baseline: `make_separate_steps`, each module's jitted step called after the other with
+`jax.block_until_ready` after each (how a one-module-at-a-time trainer runs). Both sample their
+batches on device from a synthetic hopper-shaped dataset. Each fused row has its floor:
+max(FLOPs of one step / matmul rate, 2 x train-state bytes / bandwidth).
+
+CPU, seconds:
+  python -m benchmarks.train --preset=tiny --out=results/bench/train_cpu_tiny.json
+GPU (device tool), paper sizes:
+  python -m benchmarks.train --preset=paper --out=$OUT/train_h100.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from absl import app, flags
+
+from benchmarks import common
+from dstacks_jax.configs import OptimizerConfig, StackConfig, TrainConfig
+from dstacks_jax.data.windows import WindowedDataset
+from dstacks_jax.stack import DecisionStack
+from dstacks_jax.testing import synthetic_episodes, tiny_dataset
+from dstacks_jax.train import TrainState, init_train_state, make_separate_steps, make_fused_step
+
+flags.DEFINE_string("train_batch_sizes", None, "Batch sizes of the train step, comma separated.")
+flags.DEFINE_integer("steps_per_call", None, "Fused train steps per jitted call (lax.scan).")
+flags.DEFINE_integer("num_episodes", None, "Synthetic episodes in the dataset.")
+flags.DEFINE_integer("episode_length", None, "Steps per synthetic episode.")
+flags.DEFINE_enum("train_dtype", None, ["float32", "bfloat16"], "Compute dtype of all modules.")
+
+FLAGS = flags.FLAGS
+OPTIONS = ("train_batch_sizes", "steps_per_call", "num_episodes", "episode_length", "train_dtype")
+
+
+def train_config(batch: int, steps_per_call: int) -> TrainConfig:
+    # ema_start 0: the EMA path the long run takes is the one timed.
+    opt = OptimizerConfig(learning_rate=2e-4, ema_start=0)
+    return TrainConfig(steps=steps_per_call, batch_size=batch, observation=opt, reward=opt,
+                       action=opt, log_every=steps_per_call, checkpoint_every=steps_per_call,
+                       steps_per_call=steps_per_call)
+
+
+def bench_fused(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDataset,
+                state: TrainState, repeats: int, warmup: int) -> common.Timing:
+    """Timing of one call of the fused step (`tcfg.steps_per_call` steps), state threaded
+    (a copy of `state`: the step donates its input)."""
+    traces = common.TraceCounter()
+    # The library's fused step, jitted here with a trace counter and the same donation; several
+    # steps per call are one lax.scan, as make_fused_step does off the CPU.
+    one_step = make_fused_step(stack, tcfg)
+
+    def fused(state, data):
+        state, metrics = jax.lax.scan(lambda s, _: one_step(s, data), state, None,
+                                      length=tcfg.steps_per_call)
+        return state, jax.tree_util.tree_map(lambda m: m[-1], metrics)
+
+    step = jax.jit(traces.wrap(fused), donate_argnums=(0,))
+    carry = {"state": jax.tree_util.tree_map(jnp.copy, state)}
+
+    def run(i):
+        carry["state"], metrics = step(carry["state"], dataset)
+        return carry["state"], metrics
+
+    return common.measure(run, repeats, warmup, traces)
+
+
+def bench_separate(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDataset,
+                   state: TrainState, repeats: int, warmup: int) -> dict[str, common.Timing]:
+    """{role: timing} of each module's own jitted step; their sum is the sequential baseline
+    (each step ends with block_until_ready, as a one-module-at-a-time trainer)."""
+    timings = {}
+    for role, separate in make_separate_steps(stack, tcfg).items():
+        traces = common.TraceCounter()
+        step = jax.jit(traces.wrap(separate.__wrapped__))
+        carry = {"module": state.modules[role]}
+        indices = [jnp.asarray(i, jnp.int32) for i in range(warmup + repeats)]
+
+        def run(i, step=step, carry=carry):
+            carry["module"], metrics = step(carry["module"], state.rng, indices[i], dataset)
+            return carry["module"], metrics
+
+        timings[role] = common.measure(run, repeats, warmup, traces)
+    return timings
+
+
+def step_floor(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDataset,
+               key: jax.Array, ceilings: dict, dtype: str) -> dict[str, Any]:
+    """Floor of one fused step from XLA's cost analysis of the lowered single-step program."""
+    one = dataclasses.replace(tcfg, steps=1, log_every=1, checkpoint_every=1, steps_per_call=1)
+    state = jax.eval_shape(lambda k: init_train_state(stack, one, k), key)
+    costs = common.cost_analysis(jax.jit(make_fused_step(stack, one)), state, dataset,
+                                 compile=False)
+    _, rate = common.matmul_rate_for(ceilings, dtype)
+    state_bytes = common.tree_bytes(state.modules)
+    # The whole train state (params, EMA, Adam moments) is read and written once per step.
+    floor = common.step_floor_s(costs["flops"], 2 * state_bytes, rate, ceilings["copy_bytes_per_s"])
+    return dict(step_flops=costs["flops"], cost_source=costs["source"], state_bytes=state_bytes,
+                **floor)
+
+
+def make_dataset(cfg: StackConfig) -> WindowedDataset:
+    episodes = synthetic_episodes(num_episodes=common.option("num_episodes"),
+                                  length=common.option("episode_length"), obs_dim=cfg.obs_dim,
+                                  act_dim=cfg.act_dim)
+    return tiny_dataset(cfg, episodes)
+
+
+def rows_for_batch(stack: DecisionStack, dataset: WindowedDataset, batch: int, ceilings: dict,
+                   state: TrainState, key: jax.Array) -> dict[str, Any]:
+    repeats, warmup = common.option("repeats"), FLAGS.warmup
+    steps_per_call = common.option("steps_per_call")
+    tcfg = train_config(batch, steps_per_call)
+    fused = bench_fused(stack, tcfg, dataset, state, repeats, warmup)
+    separate = bench_separate(stack, train_config(batch, 1), dataset, state, repeats, warmup)
+    floor = step_floor(stack, tcfg, dataset, key, ceilings, common.option("train_dtype"))
+    fused_step_s = fused.median_s / steps_per_call
+    sequential_s = sum(t.median_s for t in separate.values())
+    row = dict(batch=batch, steps_per_call=steps_per_call, fused_ms=1e3 * fused_step_s,
+               fused_steps_per_s=1.0 / fused_step_s, sequential_ms=1e3 * sequential_s,
+               sequential_steps_per_s=1.0 / sequential_s, speedup=sequential_s / fused_step_s,
+               floor_ms=1e3 * floor["floor_s"], ratio_to_floor=fused_step_s / floor["floor_s"],
+               floor=floor, fused_timing=fused.to_dict(),
+               separate_timing={r: t.to_dict() for r, t in separate.items()})
+    for role, timing in separate.items():
+        row[f"{role}_ms"] = 1e3 * timing.median_s
+    return row
+
+
+def main(argv) -> None:
+    del argv
+    if not FLAGS.out:
+        raise app.UsageError("--out is required")
+    precision = common.apply_matmul_precision()
+    key = jax.random.PRNGKey(0)
+    ceilings = common.measure_ceilings(common.option("matmul_size"), common.option("copy_mb"),
+                                       common.option("repeats"))
+    print(f"device: {common.device_info()}  matmul precision: {precision}")
+    print(common.format_ceilings(ceilings))
+    cfg = common.stack_config(dtype=common.option("train_dtype"), all_modules_dtype=True)
+    dataset = make_dataset(cfg)
+    stack = DecisionStack(cfg, dataset.normalizers)
+    # The initial state does not depend on the batch size: initialise (and compile) once.
+    state = init_train_state(stack, train_config(1, 1), key)
+    rows = [rows_for_batch(stack, dataset, batch, ceilings, state, key)
+            for batch in common.int_list(common.option("train_batch_sizes"), "train_batch_sizes")]
+    print("\nTrain step (ms per step; sequential = the three module steps one after another)")
+    print(common.format_table(rows, ["batch", "steps_per_call", "fused_ms", "fused_steps_per_s",
+                                     "observation_ms", "reward_ms", "action_ms", "sequential_ms",
+                                     "speedup", "floor_ms", "ratio_to_floor"]))
+    timings = [r["fused_timing"] for r in rows] + [
+        t for r in rows for t in r["separate_timing"].values()]
+    recompiled = sum(1 for t in timings
+                     if t["compiles_after_warmup"] or t["traces_after_warmup"])
+    if recompiled:
+        print(f"WARNING: {recompiled} measurement(s) recompiled after warm-up")
+    common.write_json(FLAGS.out, "train", common.resolved_options(OPTIONS), {
+        "matmul_precision": precision, "ceilings": ceilings,
+        "stack_config": dataclasses.asdict(cfg), "dataset_windows": dataset.num_windows,
+        "rows": rows, "recompiled_after_warmup": recompiled})
+    print(f"\nwrote {FLAGS.out}")
+
+
+if __name__ == "__main__":
+    app.run(main)

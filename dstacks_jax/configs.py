@@ -1,0 +1,321 @@
+"""Typed, frozen configuration dataclasses and their validation.
+
+Experiment files return `ml_collections.ConfigDict`s; the command line turns them into these
+dataclasses at the boundary (`from_config_dict`), so that library code never reads a ConfigDict.
+Every dataclass round-trips through plain JSON (`to_dict` / `from_dict`), which is how a checkpoint
+rebuilds its model without the experiment file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from typing import Any, Mapping
+
+OBSERVATION_KINDS = ("diffusion", "transformer")
+REWARD_KINDS = ("diffusion", "transformer", "mlp")
+ACTION_KINDS = ("diffusion", "transformer", "mlp")
+GOAL_KINDS = ("return", "dataset", "hindsight")
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type or inconsistent."""
+
+
+@dataclasses.dataclass(frozen=True)
+class UnetConfig:
+    dim: int = 128
+    dim_mults: tuple[int, ...] = (1, 4, 8)
+    kernel_size: int = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionConfig:
+    """Noise schedule, training objective and sampler of one diffusion module.
+
+    guidance_weight and temperature are traced at sampling time (sweepable without recompiling);
+    the step counts are static.
+    """
+
+    num_steps: int = 200
+    schedule: str = "cosine"
+    predict_epsilon: bool = True
+    clip_denoised: bool = True
+    cond_dropout: float = 0.25
+    use_guidance: bool = True
+    guidance_weight: float = 1.8
+    temperature: float = 0.1
+    sampler: str = "ddpm"  # ddpm | ddim
+    ddim_steps: int = 20
+    warm_start_steps: int = 0  # > 0: replan from the previous plan re-noised to this many steps
+
+
+@dataclasses.dataclass(frozen=True)
+class TransformerConfig:
+    hidden: int = 128
+    num_heads: int = 4
+    num_layers: int = 3  # GPT layers, or encoder layers of the encoder-decoder
+    num_decoder_layers: int = 3
+    ffn_dim: int = 1024
+    dropout: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPConfig:
+    hidden_sizes: tuple[int, ...] = (512, 512)
+    activation: str = "relu"
+
+
+@dataclasses.dataclass(frozen=True)
+class ModuleConfig:
+    """One of the three modules; `kind` picks which sub-config is used."""
+
+    kind: str = "diffusion"
+    unet: UnetConfig = UnetConfig()
+    diffusion: DiffusionConfig = DiffusionConfig()
+    transformer: TransformerConfig = TransformerConfig()
+    mlp: MLPConfig = MLPConfig()
+    compute_dtype: str = "float32"  # float32 | bfloat16
+
+
+@dataclasses.dataclass(frozen=True)
+class StackConfig:
+    """Everything needed to rebuild a DecisionStack: sizes, the three modules, the planning windows.
+
+    Window layout seen by the reward and action modules (length context_history + 1 + context_future):
+    positions before the current one hold real past steps, the current position holds the real
+    observation, later positions hold the observation module's plan.
+    """
+
+    obs_dim: int
+    act_dim: int
+    goal_dim: int
+    observation: ModuleConfig = ModuleConfig(kind="diffusion")
+    reward: ModuleConfig = ModuleConfig(kind="transformer")
+    action: ModuleConfig = ModuleConfig(kind="transformer")
+    use_reward: bool = True
+    obs_horizon: int = 100
+    obs_history: int = 0  # real past observations inpainted into the observation plan
+    context_history: int = 50
+    context_future: int = 20
+    replan_every: int = 1  # 1 = closed loop; > 1 executes that many planned actions per plan
+    goal_kind: str = "return"  # return | dataset | hindsight
+    goal_obs_dims: tuple[int, ...] = ()  # observation dims the goal vector lives in (Maze2D: (0, 1))
+    goal_inpaint: bool = False  # inpaint the goal into the last plan positions (Maze2D)
+    progressive_goal_rate: float = 0.0  # extra goal-inpainted positions per env step (0 = off)
+
+    @property
+    def context_length(self) -> int:
+        return self.context_history + 1 + self.context_future
+
+    @property
+    def window_length(self) -> int:
+        """Length of the training windows the data layer must provide."""
+        return max(self.obs_horizon, self.context_length)
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    learning_rate: float = 2e-4
+    adam_eps: float = 1e-8
+    grad_clip: float = 0.0  # 0 = no clipping (the release does not clip)
+    ema_decay: float = 0.995
+    ema_every: int = 10
+    ema_start: int = 1000
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000
+    batch_size: int = 32
+    observation: OptimizerConfig = OptimizerConfig()
+    reward: OptimizerConfig = OptimizerConfig()
+    action: OptimizerConfig = OptimizerConfig()
+    log_every: int = 100
+    checkpoint_every: int = 1000
+    steps_per_call: int = 1  # train steps fused into one jitted call (lax.scan) between host syncs
+    parallelism: str = "data"  # data (batch sharded over devices) | modules (one module per device)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the offline data comes from and how it is turned into model units."""
+
+    name: str = ""  # registry name, e.g. maze2d-umaze or hopper-medium
+    path: str = ""  # a D4RL .hdf5 file or a Minari folder; overrides `name`
+    data_dir: str = ""  # registry directory ('' = $DSTACKS_DATA or ~/.dstacks/data)
+    num_steps: int = 0  # size of a generated dataset (0 = the registry's default)
+    generate: bool = True  # generate a missing Maze2D dataset
+    normalizer: str = "cdf"  # cdf | gaussian | minmax
+    gamma: float = 0.99
+    returns_scale: float = 1.0
+    reward_scale: float = 1.0
+    val_fraction: float = 0.0  # episodes held out for validation losses
+    split_seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The evaluation environment (`dstacks_jax.envs.make` name and options)."""
+
+    name: str = ""  # '' = the dataset's env (data.name without its dataset suffix)
+    pomdp: str = ""  # '' | last2_velocity | first2_velocity | middle2_velocity | first2_position
+    multi_goal: bool = False  # Maze2D: goal drawn at reset
+    reward: str = ""  # Maze2D: '' (sparse) | sparse | dense
+    action_transform: str = ""  # '' | reflect_x | rotate30
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    num_episodes: int = 15
+    target_return: float = 0.0  # scaled units; used by return-conditioned stacks
+    max_steps: int = 0  # 0 = the env's episode length
+    backend: str = "auto"  # auto | mjx | cpu (MuJoCo C physics, jitted planner)
+    use_ema: bool = True
+    seed: int = 1000  # evaluation episodes use seeds derived from this, not the training seed
+    save_trajectories: int = 8  # episodes whose trajectories are plotted / saved
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything an experiment file sets; the stack's sizes come from the dataset."""
+
+    seed: int = 0
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+    env: EnvConfig = EnvConfig()
+    eval: EvalConfig = EvalConfig()
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation
+
+
+def validate_stack(cfg: StackConfig) -> StackConfig:
+    """Raises ConfigError with the offending field for an inconsistent stack configuration."""
+    _check_choice("observation.kind", cfg.observation.kind, OBSERVATION_KINDS)
+    _check_choice("reward.kind", cfg.reward.kind, REWARD_KINDS)
+    _check_choice("action.kind", cfg.action.kind, ACTION_KINDS)
+    _check_choice("goal_kind", cfg.goal_kind, GOAL_KINDS)
+    for name in ("obs_dim", "act_dim", "goal_dim", "obs_horizon", "replan_every"):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"stack.{name} must be >= 1, got {getattr(cfg, name)}")
+    for name in ("obs_history", "context_history", "context_future"):
+        if getattr(cfg, name) < 0:
+            raise ConfigError(f"stack.{name} must be >= 0, got {getattr(cfg, name)}")
+    needed = max(cfg.context_history, cfg.obs_history) + cfg.context_future + 1
+    if cfg.obs_horizon < needed:
+        raise ConfigError(
+            f"stack.obs_horizon={cfg.obs_horizon} is too short: the observation plan must cover "
+            f"max(context_history, obs_history) + context_future + 1 = {needed} steps")
+    if cfg.replan_every > cfg.context_future + 1:
+        raise ConfigError(
+            f"stack.replan_every={cfg.replan_every} needs context_future >= {cfg.replan_every - 1} "
+            f"planned steps, got context_future={cfg.context_future}")
+    if cfg.action.kind == "mlp" and cfg.context_future < cfg.replan_every:
+        raise ConfigError(
+            f"an mlp action module needs the next planned observation of each action: "
+            f"context_future={cfg.context_future} must be >= replan_every={cfg.replan_every}")
+    if cfg.goal_kind == "return" and cfg.goal_dim != 1:
+        raise ConfigError(f"goal_kind='return' needs goal_dim=1, got {cfg.goal_dim}")
+    if cfg.goal_kind != "return" and len(cfg.goal_obs_dims) != cfg.goal_dim:
+        raise ConfigError(
+            f"goal_obs_dims={cfg.goal_obs_dims} must list goal_dim={cfg.goal_dim} observation dims")
+    if any(not 0 <= d < cfg.obs_dim for d in cfg.goal_obs_dims):
+        raise ConfigError(f"goal_obs_dims={cfg.goal_obs_dims} out of range for obs_dim={cfg.obs_dim}")
+    if cfg.goal_inpaint and cfg.goal_kind == "return":
+        raise ConfigError("goal_inpaint needs a positional goal (goal_kind 'dataset' or 'hindsight')")
+    if cfg.goal_inpaint and cfg.observation.kind != "diffusion":
+        raise ConfigError("goal_inpaint needs a diffusion observation module")
+    for name in ("observation", "reward", "action"):
+        module = getattr(cfg, name)
+        _check_choice(f"{name}.compute_dtype", module.compute_dtype, ("float32", "bfloat16"))
+        _check_choice(f"{name}.diffusion.sampler", module.diffusion.sampler, ("ddpm", "ddim"))
+        if module.diffusion.warm_start_steps > module.diffusion.num_steps:
+            raise ConfigError(
+                f"{name}.diffusion.warm_start_steps={module.diffusion.warm_start_steps} exceeds "
+                f"num_steps={module.diffusion.num_steps}")
+    return cfg
+
+
+def validate_train(cfg: TrainConfig) -> TrainConfig:
+    _check_choice("train.parallelism", cfg.parallelism, ("data", "modules"))
+    for name in ("steps", "batch_size", "log_every", "checkpoint_every", "steps_per_call"):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"train.{name} must be >= 1, got {getattr(cfg, name)}")
+    for name in ("steps", "log_every", "checkpoint_every"):
+        if getattr(cfg, name) % cfg.steps_per_call:
+            raise ConfigError(f"train.{name}={getattr(cfg, name)} must be a multiple of "
+                              f"train.steps_per_call={cfg.steps_per_call}")
+    for name in ("observation", "reward", "action"):
+        opt = getattr(cfg, name)
+        if opt.learning_rate <= 0:
+            raise ConfigError(f"train.{name}.learning_rate must be > 0, got {opt.learning_rate}")
+        if not 0.0 <= opt.ema_decay < 1.0:
+            raise ConfigError(f"train.{name}.ema_decay must be in [0, 1), got {opt.ema_decay}")
+    return cfg
+
+
+def _check_choice(field: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{field}={value!r} is not one of {list(choices)}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Conversion from plain mappings (ConfigDict.to_dict(), JSON) with strict key and type checks.
+
+
+def from_dict(cls: type, values: Mapping[str, Any], path: str = "") -> Any:
+    """Builds dataclass `cls` from a nested mapping; unknown keys or wrong types raise ConfigError."""
+    if hasattr(values, "to_dict"):
+        values = values.to_dict()
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{path or cls.__name__} must be a mapping, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {[_join(path, k) for k in unknown]}; known keys: {sorted(fields)}")
+    kwargs = {}
+    for name, value in values.items():
+        kwargs[name] = _convert(hints[name], value, _join(path, name))
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # a required field is missing
+        raise ConfigError(f"{path or cls.__name__}: {e}") from None
+
+
+def _convert(hint: Any, value: Any, path: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, path)
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path} must be a sequence, got {value!r}")
+        (item_type, _) = typing.get_args(hint)
+        return tuple(_convert(item_type, v, f"{path}[{i}]") for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        return value
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, float, str, bool) and not _is_exact(value, hint):
+        raise ConfigError(f"{path} must be {hint.__name__}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _is_exact(value: Any, hint: type) -> bool:
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def to_dict(cfg: Any) -> dict:
+    """Dataclass -> nested dict of JSON types (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))

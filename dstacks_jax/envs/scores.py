@@ -1,0 +1,51 @@
+"""D4RL normalised scores: 100 * (return - random) / (expert - random)."""
+
+from __future__ import annotations
+
+import re
+
+import jax.numpy as jnp
+import numpy as np
+
+# (random, expert) reference returns of D4RL (REFERENCE.md).
+REFERENCE_RETURNS: dict[str, tuple[float, float]] = {
+    "hopper": (-20.272305, 3234.3),
+    "halfcheetah": (-280.178953, 12135.0),
+    "walker2d": (1.629008, 4592.3),
+    "maze2d-umaze": (23.85, 161.86),
+    "maze2d-medium": (13.13, 277.39),
+    "maze2d-large": (6.7, 273.99),
+}
+_DATASET_SUFFIXES = ("random", "medium-replay", "medium-expert", "medium", "expert", "full-replay")
+
+
+def canonical_env_name(env_name: str) -> str:
+    """'hopper-medium-v2' -> 'hopper', 'maze2d-umaze-v1' -> 'maze2d-umaze', 'Hopper-v5' -> 'hopper'.
+
+    Raises ValueError naming the known envs when nothing matches.
+    """
+    name = env_name.lower().replace("_", "")
+    name = re.sub(r"-v\d+$", "", name)
+    # Longest suffix first, so "medium-replay" is stripped before "medium".
+    for suffix in sorted(_DATASET_SUFFIXES, key=len, reverse=True):
+        if name.endswith("-" + suffix) and not name.startswith("maze2d"):
+            name = name[: -len(suffix) - 1]
+            break
+    # D4RL's "-dense" maze tasks have other reference returns, not listed here: they
+    # fall through to the error below instead of silently using the sparse ones.
+    if name not in REFERENCE_RETURNS:
+        raise ValueError(f"env_name {env_name!r} has no D4RL reference returns; "
+                         f"known: {sorted(REFERENCE_RETURNS)}")
+    return name
+
+
+def normalized_score(env_name: str, returns):
+    """returns: scalar or array of undiscounted episode returns -> same shape, 0-100 scale.
+
+    Works on numpy and JAX inputs (returns the matching array type; Python float for floats).
+    """
+    low, high = REFERENCE_RETURNS[canonical_env_name(env_name)]
+    if isinstance(returns, (int, float)):
+        return 100.0 * (float(returns) - low) / (high - low)
+    xp = np if isinstance(returns, (np.ndarray, list, tuple)) else jnp
+    return 100.0 * (xp.asarray(returns) - low) / (high - low)

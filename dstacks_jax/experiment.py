@@ -1,0 +1,218 @@
+"""From an experiment ConfigDict to a trained stack: the boundary between configs and the library.
+
+An experiment file's `get_config()` returns a ConfigDict with
+    seed, data (DataConfig fields), stack (StackConfig fields except obs_dim / act_dim / goal_dim,
+    which come from the dataset), train (TrainConfig fields), env (EnvConfig), eval (EvalConfig).
+`parse_experiment` turns it into typed frozen dataclasses, failing on unknown keys or wrong types.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from dstacks_jax.configs import (ConfigError, DataConfig, ExperimentConfig, StackConfig, from_dict,
+                                 to_dict, validate_stack)
+from dstacks_jax.data.episodes import Episodes, split_by_episode
+from dstacks_jax.data.hdf5 import load_episodes
+from dstacks_jax.data.normalizers import fit_data_normalizers
+from dstacks_jax.data.windows import WindowedDataset, make_windowed_dataset
+from dstacks_jax.loop import fit
+from dstacks_jax.stack import DecisionStack
+from dstacks_jax.train import TrainState
+
+_DERIVED_STACK_FIELDS = ("obs_dim", "act_dim", "goal_dim")
+RESOLVED_CONFIG_FILE = "config.json"
+
+
+def parse_experiment(config: Any) -> tuple[ExperimentConfig, dict]:
+    """(typed experiment config, stack fields) of an experiment ConfigDict or mapping."""
+    values = config.to_dict() if hasattr(config, "to_dict") else dict(config)
+    stack_fields = dict(values.pop("stack", {}))
+    derived = sorted(set(stack_fields) & set(_DERIVED_STACK_FIELDS))
+    if derived:
+        raise ConfigError(f"stack.{derived[0]} is taken from the dataset; remove it from the config")
+    experiment = from_dict(ExperimentConfig, values)
+    # Check the stack keys now (with placeholder sizes) so a typo fails before any data work.
+    from_dict(StackConfig, {**stack_fields, "obs_dim": 1, "act_dim": 1, "goal_dim": 1}, "stack")
+    return experiment, stack_fields
+
+
+def load_experiment_episodes(data: DataConfig,
+                             progress: Callable[[int, int], None] | None = None) -> Episodes:
+    """The dataset of an experiment: an explicit file/folder, else the registry (may generate)."""
+    if data.path:
+        path = os.path.expanduser(data.path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"data.path={data.path!r} does not exist")
+        return load_episodes(path)
+    if not data.name:
+        raise ConfigError("set data.path (a D4RL .hdf5 file or Minari folder) or data.name")
+    from dstacks_jax.datagen import load_dataset
+    return load_dataset(data.name, data_dir=data.data_dir or None,
+                        num_steps=data.num_steps or None, generate=data.generate,
+                        progress=progress)
+
+
+def build_stack_config(stack_fields: dict, episodes: Episodes) -> StackConfig:
+    """StackConfig with the sizes of `episodes` (goal size: 1 for returns, else the goal dims)."""
+    goal_kind = stack_fields.get("goal_kind", "return")
+    goal_dims = tuple(stack_fields.get("goal_obs_dims", ()))
+    goal_dim = 1 if goal_kind == "return" else len(goal_dims)
+    if goal_kind == "dataset" and episodes.goals is None:
+        raise ConfigError("stack.goal_kind='dataset' but the dataset has no goals (infos/goal)")
+    fields = {**stack_fields, "obs_dim": episodes.obs_dim, "act_dim": episodes.act_dim,
+              "goal_dim": goal_dim}
+    return validate_stack(from_dict(StackConfig, fields, "stack"))
+
+
+def prepare_datasets(experiment: ExperimentConfig, stack_config: StackConfig, episodes: Episodes
+                     ) -> tuple[WindowedDataset, WindowedDataset | None]:
+    """Splits by episode, fits the normalisers on the training split, builds device windows."""
+    data = experiment.data
+    train_episodes, val_episodes = split_by_episode(episodes, data.val_fraction, data.split_seed)
+    goal_dims = stack_config.goal_obs_dims or None
+    normalizers = fit_data_normalizers(
+        train_episodes, data.normalizer, reward_scale=data.reward_scale,
+        returns_scale=data.returns_scale, goal_obs_dims=goal_dims)
+    window = stack_config.window_length
+
+    def windows(eps):
+        return make_windowed_dataset(eps, window, normalizers=normalizers, gamma=data.gamma,
+                                     goal_obs_dims=goal_dims if eps.goals is not None else None)
+
+    return windows(train_episodes), (windows(val_episodes) if val_episodes is not None else None)
+
+
+def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] | None = None,
+                     progress: Callable[[int, int], None] | None = None
+                     ) -> tuple[DecisionStack, TrainState]:
+    """Loads / generates data, fits normalisers, trains the three modules; resumes in `workdir`."""
+    experiment, stack_fields = parse_experiment(config)
+    episodes = load_experiment_episodes(experiment.data, progress)
+    stack_config = build_stack_config(stack_fields, episodes)
+    train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
+    stack = DecisionStack(stack_config, train_data.normalizers)
+    _write_resolved_config(workdir, experiment, stack_config)
+    state = fit(stack, experiment.train, train_data, jax.random.PRNGKey(experiment.seed), workdir,
+                validation=val_data, on_log=on_log)
+    return stack, state
+
+
+def _write_resolved_config(workdir: str, experiment: ExperimentConfig,
+                           stack_config: StackConfig) -> None:
+    os.makedirs(workdir, exist_ok=True)
+    resolved = {**to_dict(experiment), "stack": to_dict(stack_config)}
+    path = os.path.join(workdir, RESOLVED_CONFIG_FILE)
+    if os.path.exists(path):
+        with open(path) as f:
+            previous = json.load(f)
+        # Resuming may extend training (train.steps) or evaluate differently (env, eval);
+        # anything else would mix two runs.
+        comparable = lambda c: {**c, "train": {**c["train"], "steps": None}, "env": None,
+                                "eval": None}
+        if comparable(previous) != comparable(resolved):
+            changed = sorted(k for k in resolved if comparable(previous).get(k) !=
+                             comparable(resolved)[k])
+            raise ConfigError(
+                f"{workdir} holds a run with a different configuration (sections {changed} "
+                f"differ); use another --workdir or --overwrite")
+    with open(path, "w") as f:
+        json.dump(resolved, f, indent=2, sort_keys=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation
+
+EVAL_FILE = "eval.json"
+
+
+def env_name_for(experiment: ExperimentConfig) -> str:
+    """experiment.env.name, else the env of the dataset name ('hopper-medium' -> 'hopper')."""
+    from dstacks_jax.envs import ENV_NAMES
+
+    if experiment.env.name:
+        return experiment.env.name
+    name = experiment.data.name
+    for env_name in sorted(ENV_NAMES, key=len, reverse=True):
+        if name == env_name or name.startswith(env_name + "-"):
+            return env_name
+    raise ConfigError(f"cannot tell the evaluation env from data.name={name!r}; set env.name")
+
+
+def make_experiment_env(experiment: ExperimentConfig):
+    from dstacks_jax import envs
+
+    env_cfg = experiment.env
+    options = {}
+    if env_cfg.pomdp:
+        options["pomdp"] = env_cfg.pomdp
+    if env_cfg.action_transform:
+        options["action_transform"] = env_cfg.action_transform
+    if env_cfg.reward:
+        options["reward"] = env_cfg.reward
+    if env_cfg.multi_goal:
+        options["multi_goal"] = True
+    return envs.make(env_name_for(experiment), **options)
+
+
+def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentConfig,
+                   workdir: str | None = None, step: int | None = None) -> dict:
+    """Batched closed-loop evaluation; writes eval.json (and plots) into `workdir` if given."""
+
+
+    from dstacks_jax.envs.evaluate import make_evaluate
+
+    env = make_experiment_env(experiment)
+    cfg = stack.config
+    if env.observation_size != cfg.obs_dim or env.action_size != cfg.act_dim:
+        raise ConfigError(
+            f"env {env_name_for(experiment)} has observation/action sizes "
+            f"({env.observation_size}, {env.action_size}) but the stack was trained on "
+            f"({cfg.obs_dim}, {cfg.act_dim})")
+    ecfg = experiment.eval
+    policy = stack.as_policy(params, ecfg.target_return)
+    run = make_evaluate(policy, env, ecfg.num_episodes, max_steps=ecfg.max_steps or None,
+                        backend=ecfg.backend, return_trajectories=True)
+    start = time.perf_counter()
+    result = run(jax.random.PRNGKey(ecfg.seed))
+    wall = time.perf_counter() - start
+    report = {
+        "env": env_name_for(experiment), "step": step, "num_episodes": ecfg.num_episodes,
+        "eval_seed": ecfg.seed, "backend": result.backend,
+        "device": str(jax.devices()[0].device_kind), "wall_time_s": wall,
+        "returns": [float(r) for r in result.returns],
+        "lengths": [int(n) for n in result.lengths],
+        "scores": [float(s) for s in result.scores],
+        "score_mean": result.score_mean, "score_stderr": result.score_stderr,
+        "return_mean": float(np.mean(result.returns)),
+    }
+    if workdir is not None:
+        os.makedirs(workdir, exist_ok=True)
+        with open(os.path.join(workdir, EVAL_FILE), "w") as f:
+            json.dump(report, f, indent=2)
+        _plot_evaluation(workdir, experiment, result, report)
+    return report
+
+
+def _plot_evaluation(workdir: str, experiment: ExperimentConfig, result, report: dict) -> None:
+    from dstacks_jax.envs import plots
+
+    name = report["env"]
+    label = experiment.data.name or name
+    fig = plots.plot_score_bars({label: (report["score_mean"], report["score_stderr"])},
+                                title=f"{label}: {report['num_episodes']} episodes")
+    fig.savefig(os.path.join(workdir, "scores.png"), dpi=100)
+    if name.startswith("maze2d") and result.trajectories is not None:
+        count = min(experiment.eval.save_trajectories, experiment.eval.num_episodes)
+        traj = result.trajectories
+        xys = [np.asarray(traj.observations[i, :, :2]) for i in range(count)]
+        goals = [np.asarray(traj.goals[i]) for i in range(count)]
+        titles = [f"score {report['scores'][i]:.0f}" for i in range(count)]
+        fig = plots.plot_rollouts(name, xys, goals, titles)
+        fig.savefig(os.path.join(workdir, "rollouts.png"), dpi=100)

@@ -1,0 +1,218 @@
+"""DecisionStack: the three modules chained into a planner (observation plan -> rewards -> action).
+
+Embedding contract. `act` is a pure function
+
+    action, state = stack.act(params, state, observation, goal, key, previous_reward)
+
+of arrays only, with no Python side effects: it works under `jax.jit`, and `jax.vmap` over a batch
+of environments (vmap `state`, `observation`, `goal`, `key` and `previous_reward`; share `params`).
+Its recurrent state (`PlannerState`: history buffers, the last observation plan for warm starts,
+the remaining planned actions) is a pytree made by `stack.init_state(params, observation, goal, key)`.
+
+Units. `observation` and the returned action are in environment units; the stack normalises and
+unnormalises with the dataset's normalisers, which it holds as constants. `goal` is the target
+return in scaled units ([1], e.g. 0.85 for hopper) for return-conditioned stacks, or the goal in
+environment coordinates ([goal_dim], e.g. Maze2D's target (x, y)) for goal-reaching stacks.
+`previous_reward` is the environment reward of the previous step (ignored at the first step).
+
+Window layout (closed loop, `replan_every = 1`): at env step t the context window of the reward and
+action modules starts at max(0, t - context_history); the current step sits at position
+p = min(t, context_history), real observations / rewards / actions fill the positions before it and
+the observation plan fills the positions after it. Open loop (`replan_every = n > 1`) plans n actions
+at once and executes them before replanning.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dstacks_jax.configs import StackConfig, validate_stack
+from dstacks_jax.data.normalizers import DataNormalizers
+from dstacks_jax.modules import MODULE_NAMES, Context, Window, make_module
+from dstacks_jax.modules.observation import goal_mask
+
+
+@struct.dataclass
+class PlannerState:
+    """Recurrent state of one environment's planner (all arrays; vmap adds a leading axis)."""
+
+    t: jax.Array  # int32 env step
+    observations: jax.Array  # [L, obs_dim] normalised real observations of the context window
+    rewards: jax.Array  # [L] scaled real rewards
+    actions: jax.Array  # [L, act_dim] normalised executed actions
+    plan: jax.Array  # [H, obs_dim] last observation plan (normalised)
+    plan_start: jax.Array  # int32 env step at the start of `plan`'s window
+    planned_actions: jax.Array  # [replan_every, act_dim] normalised
+    plan_age: jax.Array  # int32 actions of `planned_actions` already executed
+
+
+class DecisionStack:
+    """Holds the config, the three modules and the normalisers; every method is a pure function.
+
+    `normalizers` are the dataset's (`DataNormalizers`): observation and action normalisers and
+    the reward scale, held as constants of the planner.
+    """
+
+    def __init__(self, config: StackConfig, normalizers: DataNormalizers):
+        self.config = validate_stack(config)
+        self.normalizers = normalizers
+        roles = MODULE_NAMES if config.use_reward else ("observation", "action")
+        self.modules = {role: make_module(role, config) for role in roles}
+
+    # -- training ---------------------------------------------------------------------------
+
+    def init_params(self, key: jax.Array) -> dict:
+        keys = jax.random.split(key, len(self.modules))
+        return {role: m.init(k) for (role, m), k in zip(self.modules.items(), keys)}
+
+    def losses(self, params: dict, window: Window, key: jax.Array) -> dict:
+        """Teacher-forced loss of every module: {role: (loss, metrics)}."""
+        keys = jax.random.split(key, len(self.modules))
+        return {role: m.loss(params[role], window, k)
+                for (role, m), k in zip(self.modules.items(), keys)}
+
+    # -- planning ---------------------------------------------------------------------------
+
+    def init_state(self, params: dict, observation: jax.Array, goal: jax.Array,
+                   key: jax.Array) -> PlannerState:
+        """State before the first step; with warm starts it holds a fully sampled first plan."""
+        cfg = self.config
+        self._check_inputs(observation, goal)
+        state = PlannerState(
+            t=jnp.zeros((), jnp.int32),
+            observations=jnp.zeros((cfg.context_length, cfg.obs_dim)),
+            rewards=jnp.zeros((cfg.context_length,)),
+            actions=jnp.zeros((cfg.context_length, cfg.act_dim)),
+            plan=jnp.zeros((cfg.obs_horizon, cfg.obs_dim)),
+            plan_start=jnp.zeros((), jnp.int32),
+            planned_actions=jnp.zeros((cfg.replan_every, cfg.act_dim)),
+            plan_age=jnp.full((), cfg.replan_every, jnp.int32))
+        if cfg.observation.diffusion.warm_start_steps > 0 and cfg.observation.kind == "diffusion":
+            obs = self.normalizers.observations.normalize(observation)
+            state = state.replace(observations=state.observations.at[0].set(obs))
+            plan = self._observation_plan(params, state, self._model_goal(goal), key, warm=False)
+            state = state.replace(plan=plan)
+        return state
+
+    def act(self, params: dict, state: PlannerState, observation: jax.Array, goal: jax.Array,
+            key: jax.Array, previous_reward: jax.Array | float = 0.0):
+        """One environment step: (action [act_dim], next PlannerState). See the module docstring."""
+        cfg = self.config
+        self._check_inputs(observation, goal)
+        state = self._record_step(state, observation, previous_reward)
+        model_goal = self._model_goal(goal)
+        if cfg.replan_every == 1:
+            state = self._replan(params, state, model_goal, key)
+        else:
+            state = jax.lax.cond(state.plan_age >= cfg.replan_every,
+                                 lambda s: self._replan(params, s, model_goal, key),
+                                 lambda s: s, state)
+        action = state.planned_actions[jnp.minimum(state.plan_age, cfg.replan_every - 1)]
+        position = jnp.minimum(state.t, cfg.context_history)
+        state = state.replace(actions=state.actions.at[position].set(action),
+                              plan_age=state.plan_age + 1, t=state.t + 1)
+        return self.normalizers.actions.unnormalize(action), state
+
+    def as_policy(self, params: dict, target_return: float | None = None):
+        """This planner as an `envs.Policy` for batched evaluation.
+
+        The environment's goal (Maze2D's target, [goal_dim]) is passed through; a
+        return-conditioned stack ignores it and plans for `target_return` (scaled units).
+        """
+        from dstacks_jax.envs.evaluate import Policy
+
+        if self.config.goal_kind == "return":
+            if target_return is None:
+                raise ValueError("a return-conditioned stack needs target_return")
+            to_goal = lambda env_goal: jnp.full((1,), target_return, jnp.float32)
+        else:
+            to_goal = lambda env_goal: env_goal
+
+        def init(observation, env_goal, key):
+            return self.init_state(params, observation, to_goal(env_goal), key)
+
+        def act(state, observation, env_goal, key, previous_reward):
+            return self.act(params, state, observation, to_goal(env_goal), key, previous_reward)
+
+        return Policy(init=init, act=act)
+
+    def _check_inputs(self, observation, goal) -> None:
+        """Shape errors at trace time, naming what the checkpoint expects."""
+        cfg = self.config
+        if jnp.shape(observation) != (cfg.obs_dim,):
+            raise ValueError(f"observation has shape {jnp.shape(observation)}, this stack expects "
+                             f"({cfg.obs_dim},) (vmap over environments for a batch)")
+        if jnp.size(goal) != cfg.goal_dim:
+            raise ValueError(f"goal has shape {jnp.shape(goal)}, this stack expects "
+                             f"({cfg.goal_dim},) ({cfg.goal_kind} goal)")
+
+    def _model_goal(self, goal: jax.Array) -> jax.Array:
+        cfg = self.config
+        goal = jnp.asarray(goal, jnp.float32).reshape((cfg.goal_dim,))
+        if cfg.goal_kind == "return":
+            return goal
+        return self.normalizers.observations.select_dims(cfg.goal_obs_dims).normalize(goal)
+
+    def _record_step(self, state: PlannerState, observation, previous_reward) -> PlannerState:
+        """Stores r_{t-1}, slides the window once it is full, stores o_t at the current position."""
+        cfg = self.config
+        h = cfg.context_history
+        previous_position = jnp.minimum(state.t - 1, h)
+        reward_scale = self.normalizers.reward_scale or 1.0
+        reward = jnp.asarray(previous_reward, jnp.float32) / reward_scale
+        rewards = jnp.where(state.t > 0, state.rewards.at[previous_position].set(reward),
+                            state.rewards)
+        slide = state.t > h
+        roll = lambda x: jnp.where(slide, jnp.roll(x, -1, axis=0), x)
+        obs = self.normalizers.observations.normalize(jnp.asarray(observation, jnp.float32))
+        position = jnp.minimum(state.t, h)
+        return state.replace(observations=roll(state.observations).at[position].set(obs),
+                             rewards=roll(rewards), actions=roll(state.actions))
+
+    def _observation_plan(self, params, state: PlannerState, goal, key, warm: bool) -> jax.Array:
+        """[H, obs_dim]: the observation module's plan; the first q + 1 entries are real."""
+        cfg = self.config
+        horizon, p = cfg.obs_horizon, jnp.minimum(state.t, cfg.context_history)
+        q = jnp.minimum(state.t, cfg.obs_history)
+        # Plan position i <- context position p - q + i (the real history), placeholders after.
+        source = jnp.clip(p - q + jnp.arange(horizon), 0, cfg.context_length - 1)
+        values = jnp.where((jnp.arange(horizon) <= q)[:, None], state.observations[source], 0.0)
+        extra_mask = extra_values = None
+        if cfg.goal_inpaint:
+            count = 1 + jnp.floor(state.t * cfg.progressive_goal_rate).astype(jnp.int32)
+            count = jnp.clip(count, 1, horizon - q - 1)
+            extra_mask = goal_mask(cfg, count)[None]
+            extra_values = jnp.zeros((1, horizon, cfg.obs_dim)).at[
+                ..., jnp.asarray(cfg.goal_obs_dims)].set(goal)
+        previous = shift = None
+        if warm:
+            window_start = jnp.maximum(state.t - cfg.obs_history, 0)
+            previous, shift = state.plan[None], window_start - state.plan_start
+        context = Context(observations=values[None], rewards=jnp.zeros((1, horizon)),
+                          actions=jnp.zeros((1, horizon, cfg.act_dim)), goal=goal[None],
+                          position=q, obs_inpaint_mask=extra_mask,
+                          obs_inpaint_values=extra_values, previous_plan=previous, shift=shift)
+        return self.modules["observation"].sample(params["observation"], context, key)[0]
+
+    def _replan(self, params, state: PlannerState, goal, key) -> PlannerState:
+        cfg = self.config
+        obs_key, reward_key, action_key = jax.random.split(key, 3)
+        warm = cfg.observation.diffusion.warm_start_steps > 0
+        plan = self._observation_plan(params, state, goal, obs_key, warm=warm)
+        length, p = cfg.context_length, jnp.minimum(state.t, cfg.context_history)
+        q = jnp.minimum(state.t, cfg.obs_history)
+        index = jnp.arange(length)
+        planned = plan[jnp.clip(q + index - p, 0, cfg.obs_horizon - 1)]
+        observations = jnp.where((index <= p)[:, None], state.observations, planned)
+        rewards = jnp.where(index < p, state.rewards, 0.0)
+        actions = jnp.where((index < p)[:, None], state.actions, 0.0)
+        context = Context(observations=observations[None], rewards=rewards[None],
+                          actions=actions[None], goal=goal[None], position=p)
+        if "reward" in self.modules:
+            rewards = self.modules["reward"].sample(params["reward"], context, reward_key)
+            context = context.replace(rewards=rewards)
+        planned_actions = self.modules["action"].sample(params["action"], context, action_key)[0]
+        return state.replace(plan=plan, plan_start=jnp.maximum(state.t - cfg.obs_history, 0),
+                             planned_actions=planned_actions, plan_age=jnp.zeros((), jnp.int32))

@@ -1,0 +1,250 @@
+"""Training: one jitted step updates the three parameter trees, each with its own optimizer and EMA.
+
+The step samples its own batch from the device-resident `WindowedDataset` (no Python data loader),
+computes every module's teacher-forced loss, and applies per-module optax updates. Several steps
+can be fused into one call (`steps_per_call`, a `lax.scan`) so the host syncs rarely.
+
+Devices. With `parallelism="data"` the batch is sharded over all devices along its leading axis
+and the parameters are replicated: one program, gradients averaged by XLA. With
+`parallelism="modules"` each module's state lives on its own device (round robin) and the three
+per-module steps are dispatched back to back, running concurrently. Both give the same numbers as
+the single-device fused step (tests check this).
+
+A non-finite loss or gradient leaves that module's state untouched and records the first step at
+which it happened; `fit` stops with a message naming the module and the step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from dstacks_jax.configs import OptimizerConfig, TrainConfig, validate_train
+from dstacks_jax.data.windows import Batch, WindowedDataset, sample_batch
+from dstacks_jax.modules import Module, Window
+from dstacks_jax.stack import DecisionStack
+
+
+class TrainingError(RuntimeError):
+    """Training cannot continue (a module diverged, devices do not fit the batch...)."""
+
+
+@struct.dataclass
+class ModuleState:
+    params: Any
+    ema_params: Any
+    opt_state: Any
+    first_nonfinite_step: jax.Array  # int32, -1 while every update so far was finite
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array  # int32, number of updates done
+    rng: jax.Array  # root key of the data and module randomness
+    modules: dict  # role -> ModuleState
+
+
+def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
+    adam = optax.adam(cfg.learning_rate, eps=cfg.adam_eps)
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adam) if cfg.grad_clip > 0 else adam
+
+
+def init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) -> TrainState:
+    """Fresh parameters, EMA copies and optimizer states of every module (jitted: eager flax
+    initialisation dispatches op by op and is slow)."""
+    return jax.jit(lambda k: _init_train_state(stack, cfg, k))(key)
+
+
+def _init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) -> TrainState:
+    param_key, rng = jax.random.split(key)
+    params = stack.init_params(param_key)
+    modules = {}
+    for role, p in params.items():
+        optimizer = make_optimizer(getattr(cfg, role))
+        # A copy, not an alias: the train step donates its input buffers.
+        ema = jax.tree_util.tree_map(jnp.copy, p)
+        modules[role] = ModuleState(params=p, ema_params=ema, opt_state=optimizer.init(p),
+                                    first_nonfinite_step=jnp.full((), -1, jnp.int32))
+    return TrainState(step=jnp.zeros((), jnp.int32), rng=rng, modules=modules)
+
+
+def window_from_batch(batch: Batch, goal_kind: str) -> Window:
+    """The model-side view of a data batch; `goal_kind` picks what G is."""
+    goal = {"return": lambda: batch.returns[:, None],
+            "dataset": lambda: batch.goals,
+            "hindsight": lambda: batch.hindsight_goals}[goal_kind]()
+    return Window(observations=batch.observations, actions=batch.actions, rewards=batch.rewards,
+                  valid=batch.valid, goal=goal)
+
+
+def step_keys(rng: jax.Array, step: jax.Array, roles) -> tuple[jax.Array, dict]:
+    """(batch key, {role: loss key}) of one step: fused and separate steps draw the same numbers."""
+    step_key = jax.random.fold_in(rng, step)
+    batch_key, module_key = jax.random.split(step_key)
+    keys = jax.random.split(module_key, len(roles))
+    return batch_key, dict(zip(roles, keys))
+
+
+def make_module_update(module: Module, cfg: OptimizerConfig) -> Callable:
+    """update(module_state, window, key, step) -> (module_state, metrics) for one module."""
+    optimizer = make_optimizer(cfg)
+
+    def apply(state: ModuleState, grads, step):
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return state.replace(params=params, opt_state=opt_state,
+                             ema_params=_ema(state.ema_params, params, step + 1, cfg))
+
+    def skip(state: ModuleState, grads, step):
+        # A non-finite update is dropped; the first step it happened at is kept for the report.
+        first_bad = jnp.where(state.first_nonfinite_step < 0, step, state.first_nonfinite_step)
+        return state.replace(first_nonfinite_step=first_bad)
+
+    def update(state: ModuleState, window: Window, key: jax.Array, step: jax.Array):
+        (loss, metrics), grads = jax.value_and_grad(module.loss, has_aux=True)(
+            state.params, window, key)
+        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree_utils.tree_norm(grads))
+        state = jax.lax.cond(finite, apply, skip, state, grads, step)
+        return state, {"loss": loss, **metrics}
+
+    return update
+
+
+def _ema(ema, params, step, cfg: OptimizerConfig):
+    """EMA every `ema_every` steps after `ema_start`; before that the EMA tracks the params."""
+    before_start = step < cfg.ema_start
+    update_now = step % cfg.ema_every == 0
+    decay = jnp.where(before_start, 0.0, jnp.where(update_now, cfg.ema_decay, 1.0))
+    return jax.tree_util.tree_map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+
+
+def make_fused_step(stack: DecisionStack, cfg: TrainConfig, mesh: Mesh | None = None) -> Callable:
+    """The pure, unjitted `one_step(state, dataset) -> (state, metrics)`: batch + all modules."""
+    validate_train(cfg)
+    roles = tuple(stack.modules)
+    updates = {r: make_module_update(stack.modules[r], getattr(cfg, r)) for r in roles}
+    goal_kind = stack.config.goal_kind
+    length = stack.config.window_length
+    if mesh is not None and cfg.batch_size % mesh.size:
+        raise TrainingError(
+            f"train.batch_size={cfg.batch_size} must be divisible by the {mesh.size} devices")
+
+    def one_step(state: TrainState, dataset: WindowedDataset):
+        batch_key, keys = step_keys(state.rng, state.step, roles)
+        batch = sample_batch(dataset, batch_key, cfg.batch_size)
+        window = window_from_batch(batch, goal_kind).truncate(length)
+        if mesh is not None and mesh.size > 1:
+            window = jax.lax.with_sharding_constraint(
+                window, NamedSharding(mesh, PartitionSpec("data")))
+        modules, metrics = {}, {}
+        for role in roles:
+            modules[role], metrics[role] = updates[role](state.modules[role], window, keys[role],
+                                                        state.step)
+        return state.replace(step=state.step + 1, modules=modules), metrics
+
+    return one_step
+
+
+def make_train_step(stack: DecisionStack, cfg: TrainConfig, mesh: Mesh | None = None) -> Callable:
+    """`train_step(state, dataset) -> (state, metrics)` running `steps_per_call` fused steps.
+
+    One jitted program per call (a `lax.scan` over `steps_per_call` steps off the CPU); metrics
+    are the last step's. With a mesh of several devices the batch is sharded along axis 'data'
+    (data parallelism).
+    """
+    one_step = make_fused_step(stack, cfg, mesh)
+
+    def scanned_steps(state: TrainState, dataset: WindowedDataset):
+        state, metrics = jax.lax.scan(lambda s, _: one_step(s, dataset), state, None,
+                                      length=cfg.steps_per_call)
+        return state, jax.tree_util.tree_map(lambda m: m[-1], metrics)
+
+    if cfg.steps_per_call == 1:
+        return jax.jit(one_step, donate_argnums=(0,))
+    if jax.default_backend() != "cpu":
+        return jax.jit(scanned_steps, donate_argnums=(0,))
+    # XLA:CPU runs backward convolutions ~10x slower inside a while loop than at top level
+    # (measured: 5 U-Net SGD steps 0.52 s as a Python loop, 5.8 s as a fori_loop), so on the CPU
+    # the fused steps are dispatched one call each.
+    single = jax.jit(one_step, donate_argnums=(0,))
+
+    def looped_steps(state: TrainState, dataset: WindowedDataset):
+        for _ in range(cfg.steps_per_call):
+            state, metrics = single(state, dataset)
+        return state, metrics
+
+    return looped_steps
+
+
+def make_separate_steps(stack: DecisionStack, cfg: TrainConfig) -> dict:
+    """{role: jitted step(module_state, rng, step, dataset) -> (module_state, metrics)}.
+
+    Each draws the same batch and key as the fused step, so training the modules one after
+    another (or each on its own device, or in different runs) reproduces the fused step.
+    """
+    roles = tuple(stack.modules)
+    goal_kind, length = stack.config.goal_kind, stack.config.window_length
+    steps = {}
+    for role in roles:
+        update = make_module_update(stack.modules[role], getattr(cfg, role))
+
+        def step(module_state, rng, step_index, dataset, role=role, update=update):
+            batch_key, keys = step_keys(rng, step_index, roles)
+            batch = sample_batch(dataset, batch_key, cfg.batch_size)
+            window = window_from_batch(batch, goal_kind).truncate(length)
+            return update(module_state, window, keys[role], step_index)
+
+        steps[role] = jax.jit(step)
+    return steps
+
+
+def make_module_parallel_step(stack: DecisionStack, cfg: TrainConfig,
+                              devices: list | None = None) -> tuple[Callable, Callable]:
+    """(place(state, dataset), step(state, datasets)) with each module on its own device.
+
+    `place` puts module i's state and a copy of the dataset on device i % len(devices); `step`
+    dispatches the per-module steps without waiting, so they run concurrently.
+    """
+    devices = list(devices or jax.devices())
+    roles = tuple(stack.modules)
+    separate = make_separate_steps(stack, cfg)
+    assignment = {role: devices[i % len(devices)] for i, role in enumerate(roles)}
+
+    def place(state: TrainState, dataset: WindowedDataset):
+        modules = {r: jax.device_put(state.modules[r], assignment[r]) for r in roles}
+        datasets = {r: jax.device_put(dataset, assignment[r]) for r in roles}
+        return state.replace(modules=modules), datasets
+
+    def step(state: TrainState, datasets: dict):
+        modules, metrics = {}, {}
+        for _ in range(cfg.steps_per_call):
+            for role in roles:
+                device = assignment[role]
+                rng, index = jax.device_put((state.rng, state.step), device)
+                modules[role], metrics[role] = separate[role](state.modules[role], rng, index,
+                                                              datasets[role])
+            state = state.replace(step=state.step + 1, modules=dict(modules))
+        return state, metrics
+
+    return place, step
+
+
+def data_mesh(devices: list | None = None) -> Mesh:
+    """A 1-D mesh named 'data' over the given (default: all) devices."""
+    return Mesh(np.asarray(devices or jax.devices()), ("data",))
+
+
+def check_finite(state: TrainState) -> None:
+    """Raises TrainingError naming the module and step of the first non-finite update."""
+    for role, module_state in state.modules.items():
+        bad = int(module_state.first_nonfinite_step)
+        if bad >= 0:
+            raise TrainingError(
+                f"module '{role}' produced a non-finite loss or gradient at step {bad}; its update "
+                f"was skipped. Check the dataset for NaN/inf values or lower the learning rate.")

@@ -1,0 +1,26 @@
+"""maze2d-large dataset: D4RL's scripted waypoint controller, 4_000_000 steps (D4RL's size).
+
+    dstacks datagen --config experiments/datagen/maze2d_large.py          # full size
+    dstacks datagen --config experiments/datagen/maze2d_large.py:small    # 80_000 steps, quick
+    dstacks datagen --config experiments/datagen/maze2d_large.py --config.num_steps=50000
+
+Output: config.output, or when empty $DSTACKS_DATA/maze2d-large.hdf5 (small:
+maze2d-large-80000steps.hdf5), where `load_dataset("maze2d-large", num_steps=...)` finds it.
+physics="cpu" (MuJoCo C, ~30-50k steps/s on a 2-core CPU) is the default; "mjx" for GPUs.
+"""
+
+import ml_collections
+
+from dstacks_jax.datagen.config import maze2d_config_dict
+
+SMALL_STEPS = 80_000
+
+
+def get_config(size: str = "") -> ml_collections.ConfigDict:
+    """size: "" (D4RL's 4_000_000 steps) or "small" (80_000 steps)."""
+    if size not in ("", "small"):
+        raise ValueError(f"size: expected '' or 'small', got {size!r}")
+    config = maze2d_config_dict("maze2d-large", num_steps=4_000_000)
+    if size == "small":
+        config.num_steps = SMALL_STEPS
+    return config

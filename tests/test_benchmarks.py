@@ -1,0 +1,138 @@
+"""The benchmark scripts run end to end at tiny sizes and record sane numbers; the timing helpers
+catch recompilation."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import pytest
+from absl import flags
+
+from benchmarks import common, sampler, train
+
+FLAGS = flags.FLAGS
+
+SMALL = ["--preset=tiny", "--repeats=2", "--matmul_size=64", "--copy_mb=1", "--diffusion_steps=4"]
+
+
+@pytest.fixture
+def parse_flags():
+    """Parses the given command line into absl's FLAGS, restoring the defaults afterwards."""
+    def parse(args):
+        FLAGS.unparse_flags()
+        FLAGS(["benchmark"] + args)
+    yield parse
+    FLAGS.unparse_flags()
+
+
+def _positive_finite(value, where):
+    assert isinstance(value, (int, float)) and math.isfinite(value) and value > 0, (where, value)
+
+
+def _check_timing(timing, where):
+    for name in ("warmup_s", "median_s", "min_s", "max_s"):
+        _positive_finite(timing[name], f"{where}.{name}")
+    assert timing["min_s"] <= timing["median_s"] <= timing["max_s"], where
+    assert timing["compiles"] >= 1, f"{where}: the warm-up compiled nothing (watch broken?)"
+    assert timing["compiles_after_warmup"] == 0, where
+    assert timing["traces_after_warmup"] == 0, where
+
+
+def _check_record(record, script):
+    assert record["script"] == script
+    for name in ("platform", "device_kind"):
+        assert record["device"][name]
+    assert record["versions"]["jax"] == jax.__version__
+    assert record["options"]["preset"] == "tiny"
+    assert record["recompiled_after_warmup"] == 0
+    for name, rate in record["ceilings"]["matmul_flops_per_s"].items():
+        _positive_finite(rate, name)
+    _positive_finite(record["ceilings"]["copy_bytes_per_s"], "copy")
+
+
+def test_sampler_main_records_every_combination(tmp_path, parse_flags):
+    out = tmp_path / "sampler.json"
+    parse_flags(SMALL + [f"--out={out}", "--batch_sizes=2", "--samplers=ddim2,warm2",
+                         "--dtypes=float32,bfloat16", "--act_samplers=ddim2", "--act_batch=3"])
+    sampler.main([])
+    record = json.loads(out.read_text())
+    _check_record(record, "sampler")
+    assert record["options"]["diffusion_steps"] == 4  # the flag overrides the preset
+    combos = {(r["dtype"], r["sampler"], r["batch"]) for r in record["plans"]}
+    assert combos == {(d, s, 2) for d in ("float32", "bfloat16") for s in ("ddim2", "warm2")}
+    for row in record["plans"]:
+        where = f"plan {row['dtype']} {row['sampler']}"
+        for name in ("latency_ms", "plans_per_s", "floor_ms", "ratio_to_floor", "forward_flops",
+                     "param_bytes"):
+            _positive_finite(row[name], f"{where}.{name}")
+        _check_timing(row["timing"], where)
+        assert row["denoising_steps"] == 2
+        assert row["forward_batch"] == 4  # guidance: conditional + unconditional in one forward
+        assert row["plans_per_s"] == pytest.approx(2 / (row["latency_ms"] / 1e3))
+    (act,) = record["act"]
+    assert (act["sampler"], act["batch"]) == ("ddim2", 3)
+    for name in ("step_ms", "env_steps_per_s", "plan_floor_ms", "ratio_to_plan_floor"):
+        _positive_finite(act[name], f"act.{name}")
+    _check_timing(act["timing"], "act")
+    _positive_finite(record["unet_batch1"]["flops"], "unet flops")
+
+
+def test_train_main_records_fused_and_sequential(tmp_path, parse_flags):
+    out = tmp_path / "train.json"
+    parse_flags(SMALL + [f"--out={out}", "--train_batch_sizes=4", "--num_episodes=4",
+                         "--episode_length=24"])
+    train.main([])
+    record = json.loads(out.read_text())
+    _check_record(record, "train")
+    (row,) = record["rows"]
+    assert row["batch"] == 4
+    for name in ("fused_ms", "fused_steps_per_s", "sequential_ms", "sequential_steps_per_s",
+                 "speedup", "floor_ms", "ratio_to_floor", "observation_ms", "reward_ms",
+                 "action_ms"):
+        _positive_finite(row[name], name)
+    assert row["sequential_ms"] == pytest.approx(
+        row["observation_ms"] + row["reward_ms"] + row["action_ms"])
+    _positive_finite(row["floor"]["step_flops"], "step flops")
+    _check_timing(row["fused_timing"], "fused")
+    for role in ("observation", "reward", "action"):
+        _check_timing(row["separate_timing"][role], role)
+
+
+def test_measure_reports_recompilation_after_warmup():
+    traces = common.TraceCounter()
+    double = jax.jit(traces.wrap(lambda x: 2 * x))
+    # A new shape every call: each one traces and compiles again.
+    timing = common.measure(lambda i: double(jnp.ones((i + 1,))), repeats=2, traces=traces)
+    assert timing.compiles >= 1
+    assert timing.traces_after_warmup == 2
+    assert timing.compiles_after_warmup >= 2
+    steady = common.measure(lambda i: double(jnp.ones((7,))), repeats=3, traces=traces)
+    assert steady.traces_after_warmup == 0 and steady.compiles_after_warmup == 0
+
+
+def test_unet_cost_and_floor(parse_flags):
+    parse_flags(["--preset=tiny"])
+    cfg = common.stack_config()
+    one, four = common.unet_forward_cost(cfg, 1), common.unet_forward_cost(cfg, 4)
+    assert one["param_bytes"] == 4 * one["param_count"] > 0
+    # Convolution FLOPs grow with the batch (almost linearly).
+    assert 3.0 * one["flops"] < four["flops"] <= 4.0 * one["flops"] * 1.01
+    floor = common.step_floor_s(flops=2e9, weight_bytes=1e6, flop_rate=1e12, bandwidth=1e12)
+    assert floor["floor_s"] == pytest.approx(2e-3) and floor["bound"] == "compute"
+    floor = common.step_floor_s(flops=1e6, weight_bytes=4e9, flop_rate=1e12, bandwidth=1e12)
+    assert floor["floor_s"] == pytest.approx(4e-3) and floor["bound"] == "memory"
+
+
+def test_bad_options_have_clear_errors(parse_flags):
+    parse_flags(["--preset=tiny"])
+    with pytest.raises(ValueError, match="batch_sizes"):
+        common.int_list("1,x", "batch_sizes")
+    with pytest.raises(ValueError, match="diffusion_steps"):
+        common.diffusion_variant("ddim50", 10)
+    with pytest.raises(ValueError, match="unknown sampler"):
+        common.diffusion_variant("euler", 10)
+    with pytest.raises(ValueError, match="--out"):
+        common.write_json("", "x", {}, {})
+    with pytest.raises(ValueError):
+        common.write_json("/tmp/never_written.json", "x", {}, {"bad": float("nan")})

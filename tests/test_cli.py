@@ -1,0 +1,60 @@
+"""`dstacks` end to end on the quickstart with tiny overrides; user errors exit with code 2."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+QUICKSTART = os.path.join(ROOT, "experiments", "quickstart.py")
+TINY = [
+    "--config.data.num_steps=3000", "--config.train.steps=4", "--config.train.batch_size=4",
+    "--config.train.log_every=2", "--config.train.checkpoint_every=2",
+    "--config.train.steps_per_call=2", "--config.stack.obs_horizon=24",
+    "--config.stack.context_history=3", "--config.stack.context_future=3",
+    "--config.stack.observation.unet.dim=8", "--config.stack.observation.unet.dim_mults=(1,2)",
+    "--config.stack.observation.diffusion.num_steps=3",
+    "--config.stack.reward.transformer.hidden=16", "--config.stack.action.transformer.hidden=16",
+    "--config.eval.num_episodes=3", "--config.eval.max_steps=6",
+]
+
+
+def _dstacks(*args, data_dir):
+    env = {**os.environ, "DSTACKS_DATA": str(data_dir)}
+    env["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
+    return subprocess.run([sys.executable, "-m", "dstacks_jax.cli", *args], capture_output=True,
+                          text=True, env=env, timeout=900, cwd=ROOT)
+
+
+def test_run_writes_every_output_and_resumes(tmp_path):
+    workdir = tmp_path / "work"
+    result = _dstacks("run", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
+                      data_dir=tmp_path / "data")
+    assert result.returncode == 0, result.stderr[-3000:]
+    for name in ("config.json", "metrics.jsonl", "eval.json", "scores.png", "rollouts.png"):
+        assert (workdir / name).exists(), name
+    report = json.loads((workdir / "eval.json").read_text())
+    scores = np.asarray(report["scores"])
+    assert scores.shape == (3,) and np.all(np.isfinite(scores))
+    assert report["lengths"] == [6, 6, 6] and report["step"] == 4
+    steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4]
+    # A second run with more steps resumes from step 4 instead of starting over.
+    again = _dstacks("train", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
+                     "--config.train.steps=6", data_dir=tmp_path / "data")
+    assert again.returncode == 0, again.stderr[-3000:]
+    steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6]
+
+
+def test_config_typo_and_missing_dataset_exit_with_code_2(tmp_path):
+    typo = _dstacks("train", f"--config={QUICKSTART}", "--config.train.stepz=1",
+                    data_dir=tmp_path)
+    assert typo.returncode == 2
+    assert 'Did you mean "steps"' in typo.stderr
+    missing = _dstacks("train", f"--config={QUICKSTART}", "--config.data.path=/no/such.hdf5",
+                       f"--workdir={tmp_path / 'w'}", data_dir=tmp_path)
+    assert missing.returncode == 2
+    assert "data.path='/no/such.hdf5' does not exist" in missing.stderr

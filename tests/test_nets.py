@@ -1,0 +1,351 @@
+"""Behavioural tests of dstacks_jax.nets: shapes, masking/causality, null condition, dropout, dtypes,
+jit / vmap, and the parameter count of the paper-size U-Net."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dstacks_jax.nets import (
+    ACTIVATIONS,
+    MLP,
+    CausalTransformer,
+    EncoderDecoderTransformer,
+    TemporalUnet,
+    count_params,
+    mish,
+    sinusoidal_embedding,
+    unet_param_count,
+)
+
+
+def _normal(seed: int, shape) -> jax.Array:
+    return jax.random.normal(jax.random.PRNGKey(seed), shape)
+
+
+# ---------------------------------------------------------------- embeddings
+
+
+def test_mish_matches_formula():
+    x = jnp.linspace(-5.0, 5.0, 11)
+    expected = np.asarray(x) * np.tanh(np.log1p(np.exp(np.asarray(x))))
+    np.testing.assert_allclose(mish(x), expected, rtol=1e-5, atol=1e-6)
+    assert float(mish(jnp.zeros(()))) == 0.0
+
+
+def test_sinusoidal_embedding_values_and_errors():
+    t = jnp.array([0, 1, 7])
+    emb = sinusoidal_embedding(t, 16)
+    assert emb.shape == (3, 16) and emb.dtype == jnp.float32
+    np.testing.assert_allclose(emb[0, :8], 0.0, atol=1e-7)  # sin(0)
+    np.testing.assert_allclose(emb[0, 8:], 1.0, atol=1e-7)  # cos(0)
+    # Frequency 0 is 1: the first sine feature of step 7 is sin(7).
+    np.testing.assert_allclose(emb[2, 0], math.sin(7.0), rtol=1e-5)
+    # Float steps work and distinct steps give distinct embeddings.
+    assert not np.allclose(sinusoidal_embedding(jnp.array([0.5]), 16), emb[:1])
+    with pytest.raises(ValueError, match="dim"):
+        sinusoidal_embedding(t, 7)
+    with pytest.raises(ValueError, match="shape"):
+        sinusoidal_embedding(jnp.zeros((2, 2)), 8)
+
+
+# ---------------------------------------------------------------- U-Net
+
+
+def _unet_setup(cond_dim=2, horizon=8, dim=16, mults=(1, 2), c_in=3, batch=2, dtype=jnp.float32):
+    model = TemporalUnet(out_dim=c_in, dim=dim, dim_mults=mults, cond_dim=cond_dim, dtype=dtype)
+    x = _normal(1, (batch, horizon, c_in))
+    t = jnp.arange(batch) * 7
+    cond = _normal(2, (batch, cond_dim)) if cond_dim else None
+    params = jax.jit(model.clone(dtype=jnp.float32).init)(jax.random.PRNGKey(0), x, t, cond)
+    return model, params, x, t, cond
+
+
+@pytest.fixture(scope="module")
+def unet_cond():
+    """(model, params, apply, x, t, cond); apply is jitted (eager U-Net calls are slow on CPU)."""
+    model, params, x, t, cond = _unet_setup(cond_dim=2)
+    return model, params, jax.jit(model.apply), x, t, cond
+
+
+def test_unet_output_shapes(unet_cond):
+    model, params, apply, x, t, cond = unet_cond
+    out = apply(params, x, t, cond)
+    assert out.shape == x.shape and out.dtype == jnp.float32
+    assert np.all(np.isfinite(out))
+    # Unconditional, three levels, a different out_dim.
+    m = TemporalUnet(out_dim=5, dim=16, dim_mults=(1, 2, 4))
+    x16 = _normal(3, (2, 16, 4))
+    out = jax.eval_shape(lambda x: m.init_with_output(jax.random.PRNGKey(0), x, jnp.zeros((2,)))[0], x16)
+    assert out.shape == (2, 16, 5) and out.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("horizon", [100, 180, 256, 300])
+def test_unet_paper_horizons_keep_length(horizon):
+    # Locomotion (100) and Maze2D (180/256/300) horizons with mults (1, 4, 8); shapes only.
+    m = TemporalUnet(out_dim=4, dim=8, dim_mults=(1, 4, 8), cond_dim=1)
+    x = jax.ShapeDtypeStruct((1, horizon, 4), jnp.float32)
+    t = jax.ShapeDtypeStruct((1,), jnp.int32)
+    c = jax.ShapeDtypeStruct((1, 1), jnp.float32)
+    out = jax.eval_shape(lambda x, t, c: m.init_with_output(jax.random.PRNGKey(0), x, t, c)[0], x, t, c)
+    assert out.shape == (1, horizon, 4)
+
+
+def test_unet_rejects_non_divisible_horizon():
+    m = TemporalUnet(out_dim=3, dim=16, dim_mults=(1, 2, 4))
+    with pytest.raises(ValueError, match=r"H=10.*divisible.*4"):
+        m.init(jax.random.PRNGKey(0), jnp.zeros((1, 10, 3)), jnp.zeros((1,)))
+
+
+def test_unet_rejects_bad_cond_arguments(unet_cond):
+    model, params, apply, x, t, cond = unet_cond
+    with pytest.raises(ValueError, match="cond"):
+        apply(params, x, t, None)
+    with pytest.raises(ValueError, match="cond"):
+        apply(params, x, t, cond[:, :1])
+    with pytest.raises(ValueError, match="t must"):
+        apply(params, x, t[:1], cond)
+    with pytest.raises(ValueError, match="num_groups"):
+        TemporalUnet(out_dim=3, dim=12).init(jax.random.PRNGKey(0), x, t)
+
+
+def test_unet_null_condition(unet_cond):
+    model, params, apply, x, t, cond = unet_cond
+    other = cond + 3.0
+    off = jnp.zeros((2,), bool)
+    on = jnp.ones((2,), bool)
+    np.testing.assert_array_equal(apply(params, x, t, cond, off),
+                                  apply(params, x, t, other, off))
+    out_on = apply(params, x, t, cond, on)
+    assert np.max(np.abs(out_on - apply(params, x, t, other, on))) > 1e-4
+    # None means all True; the null condition differs from a real one.
+    np.testing.assert_allclose(apply(params, x, t, cond), out_on, atol=1e-6)
+    assert np.max(np.abs(out_on - apply(params, x, t, cond, off))) > 1e-4
+    # The mask is per example: row 0 conditioned, row 1 null.
+    mixed = apply(params, x, t, cond, jnp.array([True, False]))
+    np.testing.assert_allclose(mixed[0], out_on[0], atol=1e-6)
+    np.testing.assert_allclose(mixed[1], apply(params, x, t, cond, off)[1], atol=1e-6)
+
+
+def test_unet_depends_on_time_step(unet_cond):
+    model, params, apply, x, t, cond = unet_cond
+    assert np.max(np.abs(apply(params, x, t, cond) - apply(params, x, t + 5, cond))) > 1e-4
+
+
+def test_unet_keeps_full_resolution_skip(unet_cond):
+    # The last up level sees concat(upsampled, full-resolution skip): 2 * dim input channels.
+    _, params, *_ = unet_cond
+    p = params["params"]
+    assert p["up_0_res_0"]["ConvBlock_0"]["Conv_0"]["kernel"].shape == (5, 2 * 16, 16)
+    assert p["up_1_res_0"]["ConvBlock_0"]["Conv_0"]["kernel"].shape == (5, 2 * 32, 16)
+    assert p["time_dense_0"]["kernel"].shape == (16, 64)
+    assert p["cond_dense_1"]["kernel"].shape == (16, 64)
+    # Residual blocks see concat(time, cond) = 2 * dim.
+    assert p["down_0_res_0"]["Dense_0"]["kernel"].shape == (32, 16)
+
+
+def _expected_unet_params(c_in, dim, mults, cond_dim, k=5):
+    """Hand count of this file's U-Net layout (skip at every level)."""
+    emb = 2 * dim if cond_dim else dim
+
+    def conv(i, o, kk):
+        return i * o * kk + o
+
+    def res(i, o):
+        return (conv(i, o, k) + 2 * o + conv(o, o, k) + 2 * o + emb * o + o
+                + (conv(i, o, 1) if i != o else 0))
+
+    ch = [dim * m for m in mults]
+    total = conv(dim, 4 * dim, 1) + conv(4 * dim, dim, 1)
+    if cond_dim:
+        total += conv(cond_dim, dim, 1) + conv(dim, 4 * dim, 1) + conv(4 * dim, dim, 1)
+    prev = c_in
+    for i, c in enumerate(ch):
+        total += res(prev, c) + res(c, c) + (conv(c, c, 3) if i < len(ch) - 1 else 0)
+        prev = c
+    total += 2 * res(ch[-1], ch[-1])
+    for i in reversed(range(len(ch))):
+        o = ch[max(i - 1, 0)]
+        total += res(prev + ch[i], o) + res(o, o) + (conv(o, o, 4) if i > 0 else 0)
+        prev = o
+    total += conv(prev, dim, k) + 2 * dim + conv(dim, c_in, 1)
+    return total
+
+
+def test_unet_hopper_parameter_count():
+    m = TemporalUnet(out_dim=11, dim=128, dim_mults=(1, 4, 8), cond_dim=1)
+    shapes = jax.eval_shape(lambda: m.init(jax.random.PRNGKey(0), jnp.zeros((1, 100, 11)),
+                                           jnp.zeros((1,)), jnp.zeros((1, 1))))
+    n = unet_param_count(shapes)
+    print(f"hopper TemporalUnet(dim=128, mults=(1,4,8), cond_dim=1): {n:,} parameters")
+    assert n == count_params(shapes) == _expected_unet_params(11, 128, (1, 4, 8), 1)
+    # The release (no full-resolution skip) has ~59.7M; ours adds one 128-channel up stage (~0.5M).
+    assert 59.7e6 < n < 61e6
+
+
+# ---------------------------------------------------------------- transformers
+
+
+def _jit_apply(model):
+    return jax.jit(model.apply, static_argnames=("deterministic",))
+
+
+@pytest.fixture(scope="module")
+def gpt():
+    model = CausalTransformer(out_dim=3, hidden=32, num_layers=2, num_heads=4, ffn_dim=64, max_len=8,
+                              dropout=0.1, cond_dim=2)
+    tokens = _normal(4, (2, 6, 5))
+    cond = _normal(5, (2, 2))
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), tokens, cond)
+    return model, params, _jit_apply(model), tokens, cond
+
+
+@pytest.fixture(scope="module")
+def encdec():
+    model = EncoderDecoderTransformer(out_dim=3, hidden=32, num_heads=4, num_encoder_layers=1,
+                                      num_decoder_layers=2, ffn_dim=64, max_len=8, dropout=0.1)
+    enc = _normal(6, (2, 7, 4))
+    dec = _normal(7, (2, 6, 3))
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), enc, dec)
+    return model, params, _jit_apply(model), enc, dec
+
+
+def _changed_positions(a, b, tol=1e-5):
+    """Boolean [L]: positions whose output changed in any batch row / channel."""
+    return np.max(np.abs(np.asarray(a) - np.asarray(b)), axis=(0, 2)) > tol
+
+
+def test_causal_transformer_causality(gpt):
+    model, params, apply, tokens, cond = gpt
+    assert apply(params, tokens, cond).shape == (2, 6, 3)
+    base = apply(params, tokens, cond)
+    for j in range(tokens.shape[1]):
+        moved = apply(params, tokens.at[:, j].add(1.0), cond)
+        changed = _changed_positions(base, moved)
+        np.testing.assert_array_equal(changed, np.arange(tokens.shape[1]) >= j)
+    # The condition token is visible to every position.
+    assert _changed_positions(base, apply(params, tokens, cond + 1.0)).all()
+
+
+def test_causal_transformer_without_condition_and_length_check(gpt):
+    _, _, _, tokens, cond = gpt
+    model = CausalTransformer(out_dim=2, hidden=16, num_layers=1, num_heads=2, ffn_dim=32, max_len=6)
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), tokens)
+    apply = _jit_apply(model)
+    base = apply(params, tokens)
+    changed = _changed_positions(base, apply(params, tokens.at[:, 3].add(1.0)))
+    np.testing.assert_array_equal(changed, np.arange(6) >= 3)
+    with pytest.raises(ValueError, match="max_len"):
+        model.apply(params, jnp.zeros((1, 7, 5)))
+    with pytest.raises(ValueError, match="cond"):
+        model.apply(params, tokens, cond)
+    with pytest.raises(ValueError, match="num_heads"):
+        CausalTransformer(out_dim=2, hidden=10, num_heads=4).init(jax.random.PRNGKey(0), tokens)
+
+
+def test_encoder_decoder_causality(encdec):
+    model, params, apply, enc, dec = encdec
+    base = apply(params, enc, dec)
+    assert base.shape == (2, 6, 3) and base.dtype == jnp.float32
+    for j in range(dec.shape[1]):
+        changed = _changed_positions(base, apply(params, enc, dec.at[:, j].add(1.0)))
+        np.testing.assert_array_equal(changed, np.arange(dec.shape[1]) >= j)
+    # Any encoder token (even the last) reaches every decoder position.
+    for j in (0, enc.shape[1] - 1):
+        assert _changed_positions(base, apply(params, enc.at[:, j].add(1.0), dec)).all()
+    with pytest.raises(ValueError, match="encoder_tokens"):
+        apply(params, jnp.zeros((2, 9, 4)), dec)
+
+
+@pytest.mark.parametrize("which", ["gpt", "encdec"])
+def test_dropout_only_when_not_deterministic(which, gpt, encdec):
+    if which == "gpt":
+        model, params, apply, a, b = gpt
+    else:
+        model, params, apply, a, b = encdec
+    det = apply(params, a, b, deterministic=True)
+    det2 = apply(params, a, b, deterministic=True, rngs={"dropout": jax.random.PRNGKey(9)})
+    np.testing.assert_array_equal(det, det2)
+    k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    s1 = apply(params, a, b, deterministic=False, rngs={"dropout": k1})
+    s1b = apply(params, a, b, deterministic=False, rngs={"dropout": k1})
+    s2 = apply(params, a, b, deterministic=False, rngs={"dropout": k2})
+    np.testing.assert_array_equal(s1, s1b)
+    assert np.max(np.abs(s1 - det)) > 1e-4 and np.max(np.abs(s1 - s2)) > 1e-4
+
+
+# ---------------------------------------------------------------- MLP
+
+
+def test_mlp_shapes_parity_and_registry():
+    x = _normal(8, (3, 4, 5))
+    model = MLP(hidden_sizes=(8, 6), out_dim=2)
+    params = model.init(jax.random.PRNGKey(0), x)
+    out = model.apply(params, x)
+    assert out.shape == (3, 4, 2) and out.dtype == jnp.float32
+    p = params["params"]
+    h = np.asarray(x).reshape(12, 5)
+    for name in ("Dense_0", "Dense_1", "Dense_2"):
+        h = h @ np.asarray(p[name]["kernel"]) + np.asarray(p[name]["bias"])[None, :]
+        h = np.maximum(h, 0.0) if name != "Dense_2" else h
+    np.testing.assert_allclose(out, h.reshape(3, 4, 2), atol=1e-5)
+    outs = {}
+    for name in ACTIVATIONS:
+        m = MLP(hidden_sizes=(8,), out_dim=2, activation=name)
+        outs[name] = np.asarray(m.apply(m.init(jax.random.PRNGKey(0), x), x))
+    # Same weights (same init key), so different activations give different outputs.
+    assert len({o.tobytes() for o in outs.values()}) == len(ACTIVATIONS)
+    with pytest.raises(ValueError, match=r"swish.*relu"):
+        MLP(activation="swish").init(jax.random.PRNGKey(0), x)
+
+
+# ---------------------------------------------------------------- dtype, jit, vmap
+
+
+def _rel_err(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-6))
+
+
+def test_bfloat16_compute_close_to_float32(unet_cond, gpt, encdec):
+    model, params, apply, x, t, cond = unet_cond
+    m16 = model.clone(dtype=jnp.bfloat16)
+    out16 = jax.jit(m16.apply)(params, x, t, cond)
+    assert out16.dtype == jnp.float32
+    assert _rel_err(out16, apply(params, x, t, cond)) < 0.1
+    for model, params, apply, a, b in (gpt, encdec):
+        out16 = _jit_apply(model.clone(dtype=jnp.bfloat16))(params, a, b)
+        assert out16.dtype == jnp.float32
+        assert _rel_err(out16, apply(params, a, b)) < 0.1
+    xm = _normal(9, (4, 5))
+    mlp = MLP(hidden_sizes=(16, 16), out_dim=3)
+    pm = mlp.init(jax.random.PRNGKey(0), xm)
+    out16 = mlp.clone(dtype=jnp.bfloat16).apply(pm, xm)
+    assert out16.dtype == jnp.float32 and _rel_err(out16, mlp.apply(pm, xm)) < 0.1
+    # Parameters are float32 whatever the compute dtype.
+    p16 = jax.eval_shape(m16.init, jax.random.PRNGKey(0), x, t, cond)
+    assert all(p.dtype == jnp.float32 for p in jax.tree_util.tree_leaves(p16))
+
+
+def test_jit_and_vmap_over_leading_axis(unet_cond, encdec):
+    model, params, apply, x, t, cond = unet_cond
+    # `apply` is jax.jit(model.apply): it must agree with the eager call (on a 1-level U-Net, whose
+    # eager op-by-op run is cheaper than the 2-level one's).
+    m1 = model.clone(dim_mults=(1,))
+    p1 = jax.jit(m1.init)(jax.random.PRNGKey(3), x, t, cond)
+    np.testing.assert_allclose(jax.jit(m1.apply)(p1, x, t, cond), m1.apply(p1, x, t, cond), atol=1e-5)
+    xs = jnp.stack([x, x + 1.0, -x])
+    vapply = jax.jit(jax.vmap(model.apply, in_axes=(None, 0, None, None)))
+    batched = vapply(params, xs, t, cond)
+    assert batched.shape == (3,) + x.shape
+    for k in range(3):
+        np.testing.assert_allclose(batched[k], apply(params, xs[k], t, cond), atol=1e-5)
+
+    model, params, apply, enc, dec = encdec
+    fn = jax.jit(jax.vmap(model.apply, in_axes=(None, 0, 0)))
+    encs, decs = jnp.stack([enc, enc * 2.0]), jnp.stack([dec, dec - 1.0])
+    out = fn(params, encs, decs)
+    assert out.shape == (2,) + dec.shape[:2] + (3,)
+    for k in range(2):
+        np.testing.assert_allclose(out[k], apply(params, encs[k], decs[k]), atol=1e-5)

@@ -1,0 +1,44 @@
+"""The README's commands are the ones CI runs, and its embedding example works."""
+
+import os
+import re
+
+import jax
+
+from dstacks_jax.loop import fit
+from dstacks_jax.stack import DecisionStack
+from dstacks_jax.testing import tiny_dataset, tiny_stack_config, tiny_train_config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _readme() -> str:
+    with open(os.path.join(ROOT, "README.md")) as f:
+        return f.read()
+
+
+def _blocks(language: str) -> list[str]:
+    return re.findall(rf"```{language}\n(.*?)```", _readme(), re.S)
+
+
+def test_ci_runs_the_readme_install_and_test_commands():
+    install, test = _blocks("bash")[0].splitlines()[0], _blocks("bash")[1].strip()
+    with open(os.path.join(ROOT, ".ci", "run")) as f:
+        ci = f.read()
+    assert install == 'pip install -e ".[dev]"'
+    assert install in ci
+    assert test in ci
+
+
+def test_readme_embedding_example_runs(tmp_path):
+    cfg = tiny_stack_config("transformer", "mlp", "mlp", goal_dim=2, goal_kind="hindsight",
+                            goal_obs_dims=(0, 1))
+    dataset = tiny_dataset(cfg)
+    fit(DecisionStack(cfg, dataset.normalizers), tiny_train_config(steps=2), dataset,
+        jax.random.PRNGKey(0), str(tmp_path))
+    (example,) = [b for b in _blocks("python") if "stack.act" in b]
+    example = example.replace("workdirs/quickstart/checkpoints", str(tmp_path / "checkpoints"))
+    namespace = {}
+    exec(compile(example, "README.md", "exec"), namespace)
+    assert namespace["actions"].shape == (16, cfg.act_dim)
+    assert int(namespace["state"].t[0]) == 10

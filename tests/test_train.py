@@ -1,0 +1,166 @@
+"""The fused train step, its equivalence to per-module steps, EMA, NaN handling, checkpoints, resume."""
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dstacks_jax import checkpoints
+from dstacks_jax.loop import fit
+from dstacks_jax.stack import DecisionStack
+from dstacks_jax.testing import tiny_dataset, tiny_stack_config, tiny_train_config
+from dstacks_jax.train import (TrainingError, check_finite, init_train_state, make_separate_steps,
+                               make_train_step)
+
+# Small and fast to compile: transformer observations, MLP reward and action.
+FAST = ("transformer", "mlp", "mlp")
+
+
+def _setup(combo=FAST, **train_overrides):
+    cfg = tiny_stack_config(*combo)
+    dataset = tiny_dataset(cfg)
+    return DecisionStack(cfg, dataset.normalizers), dataset, tiny_train_config(**train_overrides)
+
+
+def _assert_trees_equal(a, b, atol=0.0):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=0)
+
+
+def test_fused_step_equals_separate_module_steps(key):
+    stack, dataset, cfg = _setup(("diffusion", "transformer", "mlp"), adam_eps=1e-3)
+    state = init_train_state(stack, cfg, key)
+    # Copies: the fused step donates its input.
+    separate = {r: jax.tree_util.tree_map(jnp.copy, m) for r, m in state.modules.items()}
+    fused_step = make_train_step(stack, cfg)
+    steps = make_separate_steps(stack, cfg)
+    for i in range(3):
+        for role, step in steps.items():
+            separate[role], _ = step(separate[role], state.rng, jnp.int32(i), dataset)
+        state, _ = fused_step(state, dataset)
+    # A different batch or key would move the weights by ~lr = 1e-3; 1e-6 leaves room only for
+    # float reassociation between the two programs.
+    for role in steps:
+        _assert_trees_equal(state.modules[role].params, separate[role].params, atol=1e-6)
+        _assert_trees_equal(state.modules[role].opt_state, separate[role].opt_state, atol=1e-6)
+
+
+def test_losses_fall_on_a_tiny_problem(key):
+    stack, dataset, cfg = _setup(FAST, steps=60, steps_per_call=30, batch_size=16, log_every=30,
+                                 checkpoint_every=30)
+    state = init_train_state(stack, cfg, key)
+    step = make_train_step(stack, cfg)
+    state, first = step(state, dataset)
+    state, last = step(state, dataset)
+    for role in ("observation", "reward", "action"):
+        assert float(last[role]["loss"]) < float(first[role]["loss"]), role
+
+
+def test_ema_follows_params_before_start_and_lags_after(key):
+    stack, dataset, cfg = _setup(FAST)
+    cfg = dataclasses.replace(cfg, observation=dataclasses.replace(
+        cfg.observation, ema_start=2, ema_every=1, ema_decay=0.5))
+    state = init_train_state(stack, cfg, key)
+    step = make_train_step(stack, cfg)
+    state, _ = step(state, dataset)  # step 1 < ema_start: EMA = params
+    _assert_trees_equal(state.modules["observation"].ema_params,
+                        state.modules["observation"].params)
+    previous_ema = jax.tree_util.tree_map(np.asarray, state.modules["observation"].ema_params)
+    state, _ = step(state, dataset)  # step 2: EMA = 0.5 EMA + 0.5 params
+    expected = jax.tree_util.tree_map(lambda e, p: 0.5 * e + 0.5 * np.asarray(p), previous_ema,
+                                      state.modules["observation"].params)
+    _assert_trees_equal(state.modules["observation"].ema_params, expected, atol=1e-6)
+
+
+def test_nan_in_a_batch_stops_training_naming_module_and_step(key):
+    stack, dataset, cfg = _setup(FAST)
+    poisoned = dataset.replace(rewards=dataset.rewards.at[:].set(jnp.nan))
+    state = init_train_state(stack, cfg, key)
+    before = jax.tree_util.tree_map(np.asarray, state.modules["reward"].params)
+    state, _ = make_train_step(stack, cfg)(state, poisoned)
+    # The bad update was skipped, the others went through.
+    _assert_trees_equal(state.modules["reward"].params, before)
+    with pytest.raises(TrainingError, match=r"module 'reward' .* at step 0"):
+        check_finite(state)
+
+
+def test_checkpoint_round_trip_is_exact(tmp_path, key):
+    stack, dataset, cfg = _setup(("diffusion", "transformer", "transformer"))
+    state = init_train_state(stack, cfg, key)
+    state, _ = make_train_step(stack, cfg)(state, dataset)
+    checkpoints.save_checkpoint(str(tmp_path), state, stack, cfg)
+    restored_stack, restored, restored_cfg, meta = checkpoints.load_checkpoint(str(tmp_path))
+    assert restored_stack.config == stack.config
+    assert restored_cfg == cfg
+    assert meta["step"] == 1
+    _assert_trees_equal(restored, state)
+    for name in ("observations", "actions"):
+        _assert_trees_equal(getattr(restored_stack.normalizers, name),
+                            getattr(stack.normalizers, name))
+    assert restored_stack.normalizers.reward_scale == stack.normalizers.reward_scale
+
+
+def test_resume_equals_an_uninterrupted_run(tmp_path, key):
+    stack, dataset, cfg = _setup(FAST, steps=4, log_every=2, checkpoint_every=2)
+    straight = fit(stack, cfg, dataset, key, str(tmp_path / "straight"))
+    interrupted = str(tmp_path / "interrupted")
+    fit(stack, dataclasses.replace(cfg, steps=2), dataset, key, interrupted)
+    resumed = fit(stack, cfg, dataset, jax.random.PRNGKey(123), interrupted)  # key unused on resume
+    assert int(resumed.step) == 4
+    _assert_trees_equal(resumed, straight)
+    with open(os.path.join(interrupted, "metrics.jsonl")) as f:
+        steps = [json.loads(line)["step"] for line in f]
+    assert steps == [2, 4]
+
+
+def test_resume_refuses_a_different_stack(tmp_path, key):
+    stack, dataset, cfg = _setup(FAST, steps=2)
+    fit(stack, cfg, dataset, key, str(tmp_path))
+    other_cfg = dataclasses.replace(stack.config, context_future=3, obs_horizon=9)
+    other = DecisionStack(other_cfg, stack.normalizers)
+    with pytest.raises(TrainingError, match="different stack configuration"):
+        fit(other, cfg, tiny_dataset(other_cfg), key, str(tmp_path))
+
+
+def test_stack_from_three_module_checkpoints(tmp_path, key):
+    """Modules trained in different runs combine into one stack that acts."""
+    dirs = {}
+    for role, combo in (("observation", ("diffusion", "mlp", "mlp")),
+                        ("reward", ("transformer", "transformer", "mlp")),
+                        ("action", ("transformer", "mlp", "transformer"))):
+        stack, dataset, cfg = _setup(combo, steps=2)
+        state = fit(stack, cfg, dataset, jax.random.fold_in(key, len(dirs)), str(tmp_path / role))
+        dirs[role] = os.path.join(str(tmp_path / role), "checkpoints")
+        if role == "reward":
+            reward_params = state.modules["reward"].ema_params
+    stack, params = checkpoints.load_stack_from_modules(dirs)
+    assert (stack.config.observation.kind, stack.config.reward.kind,
+            stack.config.action.kind) == ("diffusion", "transformer", "transformer")
+    _assert_trees_equal(params["reward"], reward_params)
+    state = stack.init_state(params, jnp.zeros(3), jnp.ones(1), key)
+    action, _ = jax.jit(stack.act)(params, state, jnp.zeros(3), jnp.ones(1), key)
+    assert np.all(np.isfinite(np.asarray(action)))
+
+
+def test_combining_modules_from_different_data_fails(tmp_path, key):
+    dirs = {}
+    for i, role in enumerate(("observation", "action")):
+        cfg = tiny_stack_config(*FAST, obs_dim=3 + i)
+        dataset = tiny_dataset(cfg)
+        stack = DecisionStack(cfg, dataset.normalizers)
+        fit(stack, tiny_train_config(steps=2), dataset, key, str(tmp_path / role))
+        dirs[role] = os.path.join(str(tmp_path / role), "checkpoints")
+    with pytest.raises(checkpoints.CheckpointError, match="obs_dim=3 differs from 4"):
+        checkpoints.load_stack_from_modules(dirs)
+
+
+def test_missing_checkpoint_has_a_clear_error(tmp_path):
+    with pytest.raises(checkpoints.CheckpointError, match="does not exist"):
+        checkpoints.load_checkpoint(str(tmp_path / "nowhere"))
+    os.makedirs(tmp_path / "empty")
+    with pytest.raises(checkpoints.CheckpointError, match="no checkpoint found"):
+        checkpoints.load_checkpoint(str(tmp_path / "empty"))
