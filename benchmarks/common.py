@@ -388,7 +388,10 @@ def unet_forward_cost(cfg: StackConfig, batch: int) -> dict[str, Any]:
     args = (jnp.zeros((batch, length, cfg.obs_dim)), jnp.zeros((batch,), jnp.int32),
             jnp.zeros((batch, cfg.goal_dim)), jnp.ones((batch,), bool))
     params = random_params(lambda key: net.init(key, *args))
-    costs = cost_analysis(jax.jit(net.apply), params, *args)
+    # FLOPs from the lowered (pre-optimisation) program: on GPU the compiled HLO hides the
+    # convolutions in cuDNN custom calls, and its cost analysis reported 0.011 GFLOP per forward
+    # for the 3.2 GFLOP paper U-Net (H200, results/bench/sampler_f32_h200.json).
+    costs = cost_analysis(jax.jit(net.apply), params, *args, compile=False)
     costs.update(batch=batch, param_count=tree_count(params), param_bytes=tree_bytes(params))
     return costs
 

@@ -89,12 +89,33 @@ def prepare_datasets(experiment: ExperimentConfig, stack_config: StackConfig, ep
     return windows(train_episodes), (windows(val_episodes) if val_episodes is not None else None)
 
 
+def occlude_for_env(episodes: Episodes, experiment: ExperimentConfig) -> Episodes:
+    """POMDP experiments: drop from the dataset the observation dims the env hides (env.pomdp).
+
+    A dataset that already has the occluded size is taken as occluded; any other size is an error.
+    """
+    if not experiment.env.pomdp:
+        return episodes
+    env = make_experiment_env(experiment)
+    kept = list(env.kept)
+    if episodes.obs_dim == len(kept):
+        return episodes
+    full = len(kept) + len(env.occluded)
+    if episodes.obs_dim != full:
+        raise ConfigError(f"env.pomdp={experiment.env.pomdp!r}: the dataset has {episodes.obs_dim} "
+                          f"observation dims, expected {full} (full) or {len(kept)} (occluded)")
+    return Episodes.from_flat(
+        episodes.observations[:, kept], episodes.actions, episodes.rewards, episodes.terminals,
+        episodes.timeouts, goals=episodes.goals,
+        metadata={**episodes.metadata, "occluded_dims": list(env.occluded)}, source="occluded")
+
+
 def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] | None = None,
                      progress: Callable[[int, int], None] | None = None
                      ) -> tuple[DecisionStack, TrainState]:
     """Loads / generates data, fits normalisers, trains the three modules; resumes in `workdir`."""
     experiment, stack_fields = parse_experiment(config)
-    episodes = load_experiment_episodes(experiment.data, progress)
+    episodes = occlude_for_env(load_experiment_episodes(experiment.data, progress), experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
     stack = DecisionStack(stack_config, train_data.normalizers)

@@ -6,6 +6,11 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
+
+from dstacks_jax.configs import ConfigError, EnvConfig, ExperimentConfig
+from dstacks_jax.experiment import occlude_for_env
+from dstacks_jax.testing import synthetic_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 QUICKSTART = os.path.join(ROOT, "experiments", "quickstart.py")
@@ -58,3 +63,15 @@ def test_config_typo_and_missing_dataset_exit_with_code_2(tmp_path):
                        f"--workdir={tmp_path / 'w'}", data_dir=tmp_path)
     assert missing.returncode == 2
     assert "data.path='/no/such.hdf5' does not exist" in missing.stderr
+
+
+def test_pomdp_experiments_occlude_the_dataset_like_the_env():
+    episodes = synthetic_episodes(obs_dim=11, act_dim=3)
+    experiment = ExperimentConfig(env=EnvConfig(name="hopper", pomdp="last2_velocity"))
+    occluded = occlude_for_env(episodes, experiment)
+    # Hopper: 5 positions then 6 velocities; the last two velocity dims (9, 10) are hidden.
+    np.testing.assert_array_equal(occluded.observations, episodes.observations[:, :9])
+    assert occluded.metadata["occluded_dims"] == [9, 10]
+    assert occlude_for_env(occluded, experiment) is occluded
+    with pytest.raises(ConfigError, match="has 7 observation dims"):
+        occlude_for_env(synthetic_episodes(obs_dim=7, act_dim=3), experiment)

@@ -1,0 +1,54 @@
+"""The architecture grid: hopper-medium POMDP with every observation x reward x action module
+kind, 2 x 3 x 3 = 18 stacks (the paper's Table 5).
+
+    dstacks run --config experiments/arch_grid.py:diffusion,transformer,diffusion   # best, 58.2
+    dstacks run --config experiments/arch_grid.py:transformer,mlp,mlp,budget=0.01
+
+Argument: '<observation>,<reward>,<action>[,budget=1.0]', observation in {diffusion,
+transformer}, reward and action in {diffusion, transformer, mlp}; no argument = the paper's best
+(diffusion, transformer, diffusion). budget scales train.steps (2e6 at 1.0) and the log /
+checkpoint / EMA-start steps.
+
+Each module has the paper's sizes for its role and kind (experiments/common.py): observation
+diffusion U-Net 128 x (1, 4, 8) K = 200 guidance 2.2 temperature 0.5, observation GPT 512 x 4
+layers x 16 heads; reward / action diffusion U-Net 32, reward transformer 64 x 1 head x 3+3,
+action transformer 128 x 4 heads x 3+3; MLPs 2 x 512. POMDP: the last two velocity dims hidden
+(hopper 11 -> 9). The paper trains 2 + 3 + 3 modules and combines them; runs of this file that
+share a module kind train it again (combine trained modules with
+dstacks_jax.checkpoints.load_stack_from_modules instead).
+
+Data: hopper-medium (see experiments/locomotion.py; --config.data.path=FILE for a D4RL file).
+"""
+
+import importlib.util
+import pathlib
+
+import ml_collections
+
+
+def load_common():
+    """experiments/common.py, by path (config files are not imported as a package)."""
+    path = pathlib.Path(__file__).resolve().parent / "common.py"
+    spec = importlib.util.spec_from_file_location("dstacks_experiments_common", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+OBSERVATION_KINDS = ("diffusion", "transformer")
+REWARD_KINDS = ACTION_KINDS = ("diffusion", "transformer", "mlp")
+
+
+def combinations() -> list[str]:
+    """The 18 arguments of the grid, e.g. 'diffusion,transformer,mlp'."""
+    return [f"{o},{r},{a}" for o in OBSERVATION_KINDS for r in REWARD_KINDS for a in ACTION_KINDS]
+
+
+def get_config(arg: str = "diffusion,transformer,diffusion") -> ml_collections.ConfigDict:
+    common = load_common()
+    args = common.parse_arg(arg, ("observation", "reward", "action"), {"budget": 1.0})
+    observation = common.check_choice("observation", args["observation"], OBSERVATION_KINDS)
+    reward = common.check_choice("reward", args["reward"], REWARD_KINDS)
+    action = common.check_choice("action", args["action"], ACTION_KINDS)
+    return common.locomotion_config("hopper", "medium", pomdp=True, budget=args["budget"],
+                                    observation=observation, reward=reward, action=action)

@@ -1,0 +1,321 @@
+"""Shared builders of the paper's experiment configurations (Decision Stacks, Zhao & Grover 2023).
+
+Every paper experiment file in this directory (locomotion.py, maze2d.py, arch_grid.py,
+reward_ablation.py, compositional.py) is a thin `get_config(arg)` over the functions here, so the
+hyper-parameters live in one place. Sources: /work/shared/docs/REFERENCE.md (the authors' release
+settings, which produced the paper's tables) and the paper's appendix "Hyperparameters and training
+details". Where neither states a value, the choice is ours and marked "(ours)" below.
+
+The `budget` knob (a float > 0, default 1.0 = the paper's length) shortens a run: it scales
+train.steps (2e6 at budget 1), the log / checkpoint intervals, the EMA start and, for Maze2D, the
+size of a generated dataset (never below MIN_MAZE2D_STEPS). Model sizes, horizons and sampler
+settings are never scaled, so a budget run trains the paper's model for less time. It is passed
+inside the config argument because the strict experiment parser rejects extra top-level keys:
+
+    dstacks run --config experiments/locomotion.py:hopper-medium,budget=0.01
+
+Experiment files load this module by path (`load_common()` in each file) because ml_collections
+imports a config file by its path, without putting its directory on sys.path.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import ml_collections
+
+# ---------------------------------------------------------------------------------------------
+# The paper's numbers (REFERENCE.md).
+
+LOCOMOTION_ENVS = ("hopper", "walker2d", "halfcheetah")
+LOCOMOTION_DATASETS = ("medium", "medium-replay", "medium-expert")
+MAZES = ("umaze", "medium", "large")
+
+# Goal G = discounted return-to-go divided by a per-env scale.
+RETURNS_SCALE = {"hopper": 400.0, "walker2d": 550.0, "halfcheetah": 1200.0}
+# Per-step rewards fed to the reward / action modules are divided by "about 7-15" per dataset in
+# the release; one value inside that range for all (ours: the per-dataset values are not stated).
+LOCOMOTION_REWARD_SCALE = 10.0
+# Test-time target return, in the scaled units above.
+TARGET_RETURN = {
+    ("hopper", "medium"): 0.85, ("hopper", "medium-replay"): 0.85,
+    ("hopper", "medium-expert"): 0.85,
+    ("walker2d", "medium"): 0.75, ("walker2d", "medium-replay"): 0.65,
+    ("walker2d", "medium-expert"): 0.9,
+    ("halfcheetah", "medium"): 0.5, ("halfcheetah", "medium-replay"): 0.4,
+    ("halfcheetah", "medium-expert"): 0.8,
+}
+# Classifier-free guidance weight and sampling temperature of the observation diffusion model.
+GUIDANCE_WEIGHT = {"mdp": 1.8, "pomdp": 2.2}
+TEMPERATURE = {"mdp": 0.1, "pomdp": 0.5}
+# The main POMDP tables hide the last two velocity dims (hopper 11 -> 9, others 17 -> 15).
+DEFAULT_POMDP = "last2_velocity"
+MAZE2D_HORIZON = {"umaze": 180, "medium": 256, "large": 300}
+MAZE2D_DATASET_STEPS = {"umaze": 1_000_000, "medium": 2_000_000, "large": 4_000_000}
+MIN_MAZE2D_STEPS = 20_000  # a budget run still needs episodes longer than the plan
+LOCOMOTION_HORIZON = 100
+CONTEXT_HISTORY, CONTEXT_FUTURE = 50, 20
+DIFFUSION_STEPS = 200  # K
+MAZE2D_WARM_START_STEPS = 40  # re-noise the previous plan to 40 of the 200 levels (ours)
+PROGRESSIVE_GOAL_RATE = 0.05  # goal-inpainted plan positions added per env step (ours)
+
+PAPER_TRAIN_STEPS = 2_000_000
+STEPS_PER_CALL = 100  # train steps fused into one jitted call (throughput, not a paper value)
+LOG_EVERY = 1_000
+CHECKPOINT_EVERY = 100_000
+EMA_START = 2_000  # Decision Diffuser's EMA start
+BATCH_SIZE = 32
+# The observation diffusion model follows Decision Diffuser (lr 2e-4); the other modules use
+# the paper appendix's 3e-4. Adam, no gradient clipping, EMA 0.995 every 10 steps.
+LEARNING_RATE = {"observation": 2e-4, "reward": 3e-4, "action": 3e-4}
+EVAL_EPISODES = 15
+
+
+# ---------------------------------------------------------------------------------------------
+# The config argument: "positional,...,key=value,..."
+
+
+def _parse_value(key: str, text: str, default: Any) -> Any:
+    if isinstance(default, bool):
+        lowered = text.lower()
+        if lowered not in ("true", "false", "1", "0"):
+            raise ValueError(f"{key}: expected true or false, got {text!r}")
+        return lowered in ("true", "1")
+    if isinstance(default, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise ValueError(f"{key}: expected a number, got {text!r}") from None
+    return text
+
+
+def parse_arg(arg: str, positional: tuple[str, ...], defaults: Mapping[str, Any]) -> dict:
+    """Parses a get_config argument such as "hopper-medium,pomdp=true,budget=0.01".
+
+    Items without '=' fill `positional` in order; `key=value` items set any key of `defaults`,
+    converted to the type of its default (bool: true/false/1/0, float, str). Every key of
+    `defaults` not given keeps its default; a positional name without a default is required.
+    """
+    values = dict(defaults)
+    items = [item.strip() for item in arg.split(",") if item.strip()] if arg else []
+    given_positional = [item for item in items if "=" not in item]
+    if len(given_positional) > len(positional):
+        raise ValueError(f"config argument {arg!r}: expected at most {len(positional)} positional "
+                         f"values {list(positional)}, got {given_positional}")
+    for name, text in zip(positional, given_positional):
+        values[name] = _parse_value(name, text, defaults.get(name, ""))
+    for item in items:
+        if "=" not in item:
+            continue
+        key, text = (part.strip() for part in item.split("=", 1))
+        if key not in defaults:
+            raise ValueError(f"config argument {arg!r}: unknown key {key!r}; known keys: "
+                             f"{sorted(defaults)}")
+        values[key] = _parse_value(key, text, defaults[key])
+    missing = [name for name in positional if name not in values]
+    if missing:
+        raise ValueError(f"config argument {arg!r}: missing {missing} (expected "
+                         f"'{','.join(positional)}[,key=value...]')")
+    return values
+
+
+def check_budget(budget: float) -> float:
+    if not budget > 0.0:
+        raise ValueError(f"budget: expected a number > 0 (1.0 = the paper's run), got {budget}")
+    return float(budget)
+
+
+def _multiple(value: float, unit: int) -> int:
+    """The multiple of `unit` nearest to `value`, at least `unit`."""
+    return max(unit, int(round(value / unit)) * unit)
+
+
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {list(choices)}, got {value!r}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Sections
+
+
+def unet(dim: int) -> dict:
+    """Temporal U-Net: the release's dim_mults (1, 4, 8) and kernel 5 (dim 128 obs, 32 others)."""
+    return dict(dim=dim, dim_mults=(1, 4, 8), kernel_size=5)
+
+
+def diffusion(*, use_guidance: bool, guidance_weight: float = 1.0, temperature: float = 1.0,
+              warm_start_steps: int = 0) -> dict:
+    """K = 200 cosine-schedule DDPM, epsilon prediction, x0 clipped, condition dropout 0.25."""
+    return dict(num_steps=DIFFUSION_STEPS, schedule="cosine", predict_epsilon=True,
+                clip_denoised=True, cond_dropout=0.25, use_guidance=use_guidance,
+                guidance_weight=guidance_weight, temperature=temperature, sampler="ddpm",
+                ddim_steps=20, warm_start_steps=warm_start_steps)
+
+
+# Transformer sizes per role (REFERENCE.md): the observation GPT, the reward and action
+# encoder-decoders. num_decoder_layers is unused by the GPT.
+TRANSFORMER = {
+    "observation": dict(hidden=512, num_heads=16, num_layers=4, num_decoder_layers=3,
+                        ffn_dim=2048, dropout=0.1),
+    "reward": dict(hidden=64, num_heads=1, num_layers=3, num_decoder_layers=3, ffn_dim=128,
+                   dropout=0.1),
+    "action": dict(hidden=128, num_heads=4, num_layers=3, num_decoder_layers=3, ffn_dim=1024,
+                   dropout=0.1),
+}
+UNET_DIM = {"observation": 128, "reward": 32, "action": 32}
+MLP = dict(hidden_sizes=(512, 512), activation="relu")  # the paper's 2 x 512 ReLU
+
+
+def paper_module(role: str, kind: str, *, pomdp: bool = False, maze: bool = False) -> dict:
+    """One module section (all sub-configs filled with the paper's sizes for `role`).
+
+    Observation diffusion: guidance 1.8 / temperature 0.1 (MDP), 2.2 / 0.5 (POMDP); Maze2D
+    conditions through the goal embedding plus inpainting, without guidance, at temperature 0.5
+    and with warm-started replanning (ours: the paper gives no Maze2D sampler values). Reward and
+    action diffusion models are conditioned by inpainting, no guidance, temperature 0.5 (ours).
+    """
+    check_choice("role", role, ("observation", "reward", "action"))
+    if role == "observation" and maze:
+        diff = diffusion(use_guidance=False, temperature=0.5,
+                         warm_start_steps=MAZE2D_WARM_START_STEPS)
+    elif role == "observation":
+        setting = "pomdp" if pomdp else "mdp"
+        diff = diffusion(use_guidance=True, guidance_weight=GUIDANCE_WEIGHT[setting],
+                         temperature=TEMPERATURE[setting])
+    else:
+        diff = diffusion(use_guidance=False, temperature=0.5)
+    return dict(kind=kind, unet=unet(UNET_DIM[role]), diffusion=diff,
+                transformer=dict(TRANSFORMER[role]), mlp=dict(MLP), compute_dtype="float32")
+
+
+def paper_stack(observation: str = "diffusion", reward: str = "transformer",
+                action: str = "transformer", *, pomdp: bool = False, maze: str = "",
+                use_reward: bool = True) -> ml_collections.ConfigDict:
+    """The `stack` section. Locomotion: return-conditioned, plan of 100 observations with the
+    current one inpainted (obs_history 0, as the release), context 50 past + 20 planned steps.
+    Maze2D (`maze` set): goal = target (x, y) relabelled from the window end (hindsight),
+    inpainted at the plan end with progressive conditioning, horizon 180 / 256 / 300."""
+    fields = dict(
+        observation=paper_module("observation", observation, pomdp=pomdp, maze=bool(maze)),
+        reward=paper_module("reward", reward), action=paper_module("action", action),
+        use_reward=use_reward, obs_horizon=LOCOMOTION_HORIZON, obs_history=0,
+        context_history=CONTEXT_HISTORY, context_future=CONTEXT_FUTURE, replan_every=1,
+        goal_kind="return", goal_obs_dims=(), goal_inpaint=False, progressive_goal_rate=0.0)
+    if maze:
+        check_choice("maze", maze, MAZES)
+        fields.update(obs_horizon=MAZE2D_HORIZON[maze], goal_kind="hindsight",
+                      goal_obs_dims=(0, 1), goal_inpaint=observation == "diffusion",
+                      progressive_goal_rate=PROGRESSIVE_GOAL_RATE if observation == "diffusion"
+                      else 0.0)
+    return ml_collections.ConfigDict(fields)
+
+
+def paper_train(budget: float = 1.0) -> ml_collections.ConfigDict:
+    """The `train` section: Adam, batch 32, 2e6 steps x budget, EMA 0.995 every 10 steps."""
+    budget = check_budget(budget)
+    raw = max(1, int(round(PAPER_TRAIN_STEPS * budget)))
+    per_call = min(STEPS_PER_CALL, raw)
+    steps = _multiple(raw, per_call)
+
+    def optimizer(role: str) -> dict:
+        return dict(learning_rate=LEARNING_RATE[role], adam_eps=1e-8, grad_clip=0.0,
+                    ema_decay=0.995, ema_every=10, ema_start=int(round(EMA_START * budget)))
+
+    return ml_collections.ConfigDict(dict(
+        steps=steps, batch_size=BATCH_SIZE, observation=optimizer("observation"),
+        reward=optimizer("reward"), action=optimizer("action"),
+        log_every=_multiple(min(LOG_EVERY, steps / 20), per_call),
+        checkpoint_every=_multiple(min(CHECKPOINT_EVERY * budget, steps), per_call),
+        steps_per_call=per_call, parallelism="data"))
+
+
+def paper_eval(target_return: float = 0.0) -> ml_collections.ConfigDict:
+    """15 episodes at the env's episode length, EMA parameters, seeds apart from training's."""
+    return ml_collections.ConfigDict(dict(
+        num_episodes=EVAL_EPISODES, target_return=target_return, max_steps=0, backend="auto",
+        use_ema=True, seed=1000, save_trajectories=8))
+
+
+def _data(name: str, *, returns_scale: float, reward_scale: float, num_steps: int = 0
+          ) -> ml_collections.ConfigDict:
+    return ml_collections.ConfigDict(dict(
+        name=name, path="", data_dir="", num_steps=num_steps, generate=True, normalizer="cdf",
+        gamma=0.99, returns_scale=returns_scale, reward_scale=reward_scale, val_fraction=0.0,
+        split_seed=0))
+
+
+def _env(name: str, *, pomdp: str = "", multi_goal: bool = False, reward: str = "",
+         action_transform: str = "") -> ml_collections.ConfigDict:
+    return ml_collections.ConfigDict(dict(name=name, pomdp=pomdp, multi_goal=multi_goal,
+                                          reward=reward, action_transform=action_transform))
+
+
+def _experiment(data, stack, train, env, eval_) -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+    config.data, config.stack, config.train, config.env, config.eval = data, stack, train, env, eval_
+    return config
+
+
+def pomdp_preset(pomdp: bool | str) -> str:
+    """False / '' -> '' (MDP); True -> the main tables' 'last2_velocity'; a preset name as is."""
+    if pomdp is True:
+        return DEFAULT_POMDP
+    if pomdp is False or pomdp == "":
+        return ""
+    from dstacks_jax.envs import POMDP_PRESETS
+
+    return check_choice("pomdp", pomdp, POMDP_PRESETS)
+
+
+def locomotion_config(env: str, dataset: str, pomdp: bool | str = False, budget: float = 1.0, *,
+                      observation: str = "diffusion", reward: str = "transformer",
+                      action: str = "transformer", use_reward: bool = True
+                      ) -> ml_collections.ConfigDict:
+    """D4RL locomotion (hopper / walker2d / halfcheetah x medium / medium-replay / medium-expert),
+    MDP or POMDP (`pomdp`: True for the main tables' occlusion, or a POMDP_PRESETS name).
+
+    data.name is '<env>-<dataset>'; the registry reports how to get a missing file, and
+    --config.data.path=FILE.hdf5 takes a D4RL file. A POMDP run sets env.pomdp; the experiment
+    path drops the same dims from a full-size dataset.
+    """
+    check_choice("env", env, LOCOMOTION_ENVS)
+    check_choice("dataset", dataset, LOCOMOTION_DATASETS)
+    occlusion = pomdp_preset(pomdp)
+    return _experiment(
+        data=_data(f"{env}-{dataset}", returns_scale=RETURNS_SCALE[env],
+                   reward_scale=LOCOMOTION_REWARD_SCALE),
+        stack=paper_stack(observation, reward, action, pomdp=bool(occlusion),
+                          use_reward=use_reward),
+        train=paper_train(budget), env=_env(env, pomdp=occlusion),
+        eval_=paper_eval(TARGET_RETURN[(env, dataset)]))
+
+
+def split_dataset_name(name: str) -> tuple[str, str]:
+    """'walker2d-medium-replay' -> ('walker2d', 'medium-replay'), with checks."""
+    env, _, dataset = name.partition("-")
+    if env not in LOCOMOTION_ENVS or dataset not in LOCOMOTION_DATASETS:
+        known = [f"{e}-{d}" for e in LOCOMOTION_ENVS for d in LOCOMOTION_DATASETS]
+        raise ValueError(f"dataset: expected one of {known}, got {name!r}")
+    return env, dataset
+
+
+def maze2d_config(maze: str, multi_goal: bool = False, budget: float = 1.0, *,
+                  reward: str = "", action_transform: str = "") -> ml_collections.ConfigDict:
+    """Maze2D (umaze / medium / large), single goal (the fixed D4RL target) or multi goal (a goal
+    drawn at reset). The dataset (D4RL's scripted controller, sparse reward) is generated on first
+    use at D4RL's size x budget (at least MIN_MAZE2D_STEPS). `reward` / `action_transform` pick an
+    evaluation-env variant (the compositional experiments)."""
+    check_choice("maze", maze, MAZES)
+    budget = check_budget(budget)
+    name = f"maze2d-{maze}"
+    num_steps = 0 if budget == 1.0 else max(MIN_MAZE2D_STEPS,
+                                           int(round(MAZE2D_DATASET_STEPS[maze] * budget)))
+    return _experiment(
+        data=_data(name, returns_scale=1.0, reward_scale=1.0, num_steps=num_steps),
+        stack=paper_stack("diffusion", "transformer", "transformer", maze=maze),
+        train=paper_train(budget),
+        env=_env(name, multi_goal=multi_goal, reward=reward, action_transform=action_transform),
+        eval_=paper_eval(0.0))
