@@ -96,7 +96,7 @@ def occlude_for_env(episodes: Episodes, experiment: ExperimentConfig) -> Episode
     """
     if not experiment.env.pomdp:
         return episodes
-    env = make_experiment_env(experiment)
+    env = _find_wrapper(make_experiment_env(experiment), "kept")
     kept = list(env.kept)
     if episodes.obs_dim == len(kept):
         return episodes
@@ -110,12 +110,45 @@ def occlude_for_env(episodes: Episodes, experiment: ExperimentConfig) -> Episode
         metadata={**episodes.metadata, "occluded_dims": list(env.occluded)}, source="occluded")
 
 
+def _find_wrapper(env, attribute: str):
+    """The first env in the wrapper chain with `attribute` (None if there is none)."""
+    while env is not None:
+        if hasattr(type(env), attribute) or attribute in vars(env):
+            return env
+        env = getattr(env, "env", None)
+    return None
+
+
+def transform_actions_for_env(episodes: Episodes, experiment: ExperimentConfig) -> Episodes:
+    """Compositional variants: the env applies force = M a, so the dataset's recorded forces f
+    become the actions a = M^-1 f the policy must output in the transformed env."""
+    if not experiment.env.action_transform:
+        return episodes
+    wrapper = _find_wrapper(make_experiment_env(experiment), "transform_action")
+    matrix = np.asarray(wrapper.matrix, np.float64)
+    if episodes.act_dim != matrix.shape[0]:
+        raise ConfigError(f"env.action_transform needs {matrix.shape[0]}-D actions, the dataset "
+                          f"has {episodes.act_dim}")
+    actions = np.linalg.solve(matrix, episodes.actions.T.astype(np.float64)).T
+    return Episodes.from_flat(
+        episodes.observations, actions.astype(np.float32), episodes.rewards, episodes.terminals,
+        episodes.timeouts, goals=episodes.goals,
+        metadata={**episodes.metadata, "action_transform": experiment.env.action_transform},
+        source="transformed")
+
+
+def adapt_dataset_to_env(episodes: Episodes, experiment: ExperimentConfig) -> Episodes:
+    """The dataset as the evaluation env presents it: occluded observations, mapped actions."""
+    return transform_actions_for_env(occlude_for_env(episodes, experiment), experiment)
+
+
 def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] | None = None,
                      progress: Callable[[int, int], None] | None = None
                      ) -> tuple[DecisionStack, TrainState]:
     """Loads / generates data, fits normalisers, trains the three modules; resumes in `workdir`."""
     experiment, stack_fields = parse_experiment(config)
-    episodes = occlude_for_env(load_experiment_episodes(experiment.data, progress), experiment)
+    episodes = adapt_dataset_to_env(load_experiment_episodes(experiment.data, progress),
+                                    experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
     stack = DecisionStack(stack_config, train_data.normalizers)

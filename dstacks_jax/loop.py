@@ -37,7 +37,8 @@ def fit(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, key: j
     _truncate_jsonl(metrics_path, int(state.step))
     step_fn, state, data = _step_function(stack, cfg, state, dataset)
     validation_fn = _validation_function(stack, cfg, validation)
-    last_time, last_step = time.perf_counter(), int(state.step)
+    start_time = last_time = time.perf_counter()
+    last_step = int(state.step)
     while int(state.step) < cfg.steps:
         state, metrics = step_fn(state, data)
         step = int(state.step)
@@ -45,6 +46,7 @@ def fit(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, key: j
             check_finite(state)
             now = time.perf_counter()
             record = {"step": step, "steps_per_second": (step - last_step) / (now - last_time),
+                      "elapsed_s": now - start_time,  # wall time of this fit call so far
                       **_flatten(jax.device_get(metrics))}
             if validation_fn is not None:
                 record.update(validation_fn(state, step))

@@ -106,6 +106,8 @@ class DecisionStack:
         if cfg.replan_every == 1:
             state = self._replan(params, state, model_goal, key)
         else:
+            # Under vmap this cond becomes a select that plans every step anyway: open loop saves
+            # compute only for an unbatched planner (or one whose batch replans in lockstep).
             state = jax.lax.cond(state.plan_age >= cfg.replan_every,
                                  lambda s: self._replan(params, s, model_goal, key),
                                  lambda s: s, state)

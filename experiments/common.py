@@ -255,7 +255,8 @@ def _env(name: str, *, pomdp: str = "", multi_goal: bool = False, reward: str = 
 def _experiment(data, stack, train, env, eval_) -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
-    config.data, config.stack, config.train, config.env, config.eval = data, stack, train, env, eval_
+    config.data, config.stack, config.train = data, stack, train
+    config.env, config.eval = env, eval_
     return config
 
 

@@ -5,7 +5,7 @@ hopper / walker2d / halfcheetah medium) and Table 6 (hopper-medium POMDP, every 
     dstacks run --config experiments/reward_ablation.py:hopper-medium,use_reward=false
     dstacks run --config experiments/reward_ablation.py:hopper-medium,use_reward=true
     dstacks run --config experiments/reward_ablation.py:walker2d-medium,use_reward=false,pomdp=true
-    dstacks run --config experiments/reward_ablation.py:hopper-medium,use_reward=false,pomdp=true,observation=transformer,action=mlp
+    dstacks run --config experiments/reward_ablation.py:hopper-medium,pomdp=true,action=mlp
 
 Argument: '<env>-<dataset>[,use_reward=false][,pomdp=false][,observation=diffusion]
 [,action=transformer][,budget=1.0]'. Defaults: hopper-medium, without reward, MDP, diffusion

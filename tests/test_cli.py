@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -75,3 +77,17 @@ def test_pomdp_experiments_occlude_the_dataset_like_the_env():
     assert occlude_for_env(occluded, experiment) is occluded
     with pytest.raises(ConfigError, match="has 7 observation dims"):
         occlude_for_env(synthetic_episodes(obs_dim=7, act_dim=3), experiment)
+
+
+def test_compositional_experiments_map_dataset_forces_to_transformed_actions():
+    from dstacks_jax.envs import make
+    from dstacks_jax.experiment import transform_actions_for_env
+
+    episodes = synthetic_episodes(obs_dim=4, act_dim=2, goal_dim=2)
+    experiment = ExperimentConfig(env=EnvConfig(name="maze2d-umaze", action_transform="rotate30"))
+    mapped = transform_actions_for_env(episodes, experiment)
+    env = make("maze2d-umaze", action_transform="rotate30")
+    # Executing the mapped actions in the rotated env applies the dataset's original forces.
+    forces = np.asarray(jax.vmap(env.transform_action)(jnp.asarray(mapped.actions)))
+    np.testing.assert_allclose(forces, episodes.actions, atol=1e-5)
+    assert not np.allclose(mapped.actions, episodes.actions)

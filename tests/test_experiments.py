@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import importlib.util
 import pathlib
+import re
 
 import jax
 import jax.numpy as jnp
@@ -206,7 +207,7 @@ def shrink(config):
 
 @pytest.fixture(scope="module")
 def compiled_steps() -> dict:
-    """(shrunk StackConfig, TrainConfig) -> (stack, jitted train step, initial state on the host)."""
+    """(shrunk StackConfig, TrainConfig) -> (stack, jitted train step, host initial state)."""
     return {}
 
 
@@ -216,7 +217,8 @@ def test_one_training_step_at_tiny_sizes(name, arg, key, compiled_steps):
     episodes = occlude_for_env(episodes_for(experiment), experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     if (name, arg) in SHARED_STEP:  # the sharing is real: the shrunk stacks are equal
-        other_experiment, other_fields = parse_experiment(shrink(get_config(*SHARED_STEP[name, arg])))
+        other = shrink(get_config(*SHARED_STEP[name, arg]))
+        other_experiment, other_fields = parse_experiment(other)
         assert build_stack_config(other_fields, episodes) == stack_config
         assert other_experiment.train == experiment.train
     train_data, _ = prepare_datasets(experiment, stack_config, episodes)
@@ -238,3 +240,20 @@ def test_one_training_step_at_tiny_sizes(name, arg, key, compiled_steps):
             jax.tree_util.tree_leaves(before[role]),
             jax.tree_util.tree_leaves(state.modules[role].params), strict=True)]
         assert any(moved), f"{role} parameters did not change"
+
+
+def readme_commands() -> list[tuple[str, str | None]]:
+    """(file, argument) of every literal `--config experiments/<file>.py[:arg]` in the README
+    (shell loops with $variables are covered by ALL_CASES)."""
+    text = (EXPERIMENTS / "README.md").read_text()
+    found = re.findall(r"--config experiments/(\w+)\.py(?::([^\s`]+))?", text)
+    return [(name, arg or None) for name, arg in found if "$" not in (arg or "")]
+
+
+def test_readme_lists_every_file_and_its_commands_parse():
+    commands = readme_commands()
+    files = {name for name, _ in commands}
+    assert {"locomotion", "maze2d", "arch_grid", "reward_ablation", "compositional"} <= files
+    assert len(commands) >= 40
+    for name, arg in commands:
+        parse_experiment(get_config(name, arg))
