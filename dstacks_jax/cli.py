@@ -32,6 +32,9 @@ config_flags.DEFINE_config_file("config", None, "experiment file (a get_config()
                                 lock_config=True)
 flags.DEFINE_string("workdir", None, "work directory (default: workdirs/<config file name>)")
 flags.DEFINE_bool("overwrite", False, "delete the work directory first instead of resuming")
+for _role in ("observation", "reward", "action"):
+    flags.DEFINE_string(f"{_role}_checkpoint", None,
+                        f"evaluate: take the {_role} module from this checkpoint directory")
 
 
 def _usage() -> str:
@@ -120,7 +123,18 @@ def _run_all() -> None:
 
 
 def _evaluate() -> None:
-    _evaluate_workdir(_workdir("evaluate"))
+    from dstacks_jax.checkpoints import load_stack_from_modules
+    from dstacks_jax.experiment import parse_experiment
+
+    roles = ("observation", "reward", "action")
+    module_dirs = {r: FLAGS[f"{r}_checkpoint"].value for r in roles
+                   if FLAGS[f"{r}_checkpoint"].value}
+    if not module_dirs:
+        _evaluate_workdir(_workdir("evaluate"))
+        return
+    experiment, _ = parse_experiment(FLAGS.config)
+    stack, params = load_stack_from_modules(module_dirs, use_ema=experiment.eval.use_ema)
+    _evaluate_workdir(_workdir("evaluate"), stack, params)
 
 
 def _datagen() -> None:

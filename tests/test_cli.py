@@ -23,6 +23,7 @@ TINY = [
     "--config.stack.context_history=3", "--config.stack.context_future=3",
     "--config.stack.observation.unet.dim=8", "--config.stack.observation.unet.dim_mults=(1,2)",
     "--config.stack.observation.diffusion.num_steps=3",
+    "--config.stack.observation.diffusion.warm_start_steps=2",
     "--config.stack.reward.transformer.hidden=16", "--config.stack.action.transformer.hidden=16",
     "--config.eval.num_episodes=3", "--config.eval.max_steps=6",
 ]
@@ -33,6 +34,11 @@ def _dstacks(*args, data_dir):
     env["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
     return subprocess.run([sys.executable, "-m", "dstacks_jax.cli", *args], capture_output=True,
                           text=True, env=env, timeout=900, cwd=ROOT)
+
+
+def _logged_steps(workdir) -> list[int]:
+    lines = (workdir / "metrics.jsonl").read_text().splitlines()
+    return [json.loads(line)["step"] for line in lines]
 
 
 def test_run_writes_every_output_and_resumes(tmp_path):
@@ -46,14 +52,22 @@ def test_run_writes_every_output_and_resumes(tmp_path):
     scores = np.asarray(report["scores"])
     assert scores.shape == (3,) and np.all(np.isfinite(scores))
     assert report["lengths"] == [6, 6, 6] and report["step"] == 4
-    steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    steps = _logged_steps(workdir)
     assert steps == [2, 4]
     # A second run with more steps resumes from step 4 instead of starting over.
     again = _dstacks("train", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
                      "--config.train.steps=6", data_dir=tmp_path / "data")
     assert again.returncode == 0, again.stderr[-3000:]
-    steps = [json.loads(line)["step"] for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    steps = _logged_steps(workdir)
     assert steps == [2, 4, 6]
+    # A stack assembled from module checkpoints (here all three from the same run) evaluates.
+    checkpoints = workdir / "checkpoints"
+    combined = _dstacks("evaluate", f"--config={QUICKSTART}", f"--workdir={tmp_path / 'mix'}",
+                        *TINY, *(f"--{role}_checkpoint={checkpoints}"
+                                 for role in ("observation", "reward", "action")),
+                        data_dir=tmp_path / "data")
+    assert combined.returncode == 0, combined.stderr[-3000:]
+    assert len(json.loads((tmp_path / "mix" / "eval.json").read_text())["scores"]) == 3
 
 
 def test_config_typo_and_missing_dataset_exit_with_code_2(tmp_path):
