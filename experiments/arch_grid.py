@@ -9,7 +9,7 @@ transformer}, reward and action in {diffusion, transformer, mlp}; no argument = 
 (diffusion, transformer, diffusion). budget scales train.steps (2e6 at 1.0) and the log /
 checkpoint / EMA-start steps.
 
-Each module has the paper's sizes for its role and kind (experiments/common.py): observation
+Each module has the paper's sizes for its role and kind (dstacks_jax/paper_configs.py): observation
 diffusion U-Net 128 x (1, 4, 8) K = 200 guidance 2.2 temperature 0.5, observation GPT 512 x 4
 layers x 16 heads; reward / action diffusion U-Net 32, reward transformer 64 x 1 head x 3+3,
 action transformer 128 x 4 heads x 3+3; MLPs 2 x 512. POMDP: the last two velocity dims hidden
@@ -20,19 +20,9 @@ dstacks_jax.checkpoints.load_stack_from_modules instead).
 Data: hopper-medium (see experiments/locomotion.py; --config.data.path=FILE for a D4RL file).
 """
 
-import importlib.util
-import pathlib
-
 import ml_collections
 
-
-def load_common():
-    """experiments/common.py, by path (config files are not imported as a package)."""
-    path = pathlib.Path(__file__).resolve().parent / "common.py"
-    spec = importlib.util.spec_from_file_location("dstacks_experiments_common", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from dstacks_jax import paper_configs as common
 
 
 OBSERVATION_KINDS = ("diffusion", "transformer")
@@ -45,7 +35,6 @@ def combinations() -> list[str]:
 
 
 def get_config(arg: str = "diffusion,transformer,diffusion") -> ml_collections.ConfigDict:
-    common = load_common()
     args = common.parse_arg(arg, ("observation", "reward", "action"), {"budget": 1.0})
     observation = common.check_choice("observation", args["observation"], OBSERVATION_KINDS)
     reward = common.check_choice("reward", args["reward"], REWARD_KINDS)

@@ -27,18 +27,11 @@ import pathlib
 
 import ml_collections
 
+from dstacks_jax import paper_configs as common
+
 ACTIONS = {"unscaled": "", "reflect_x": "reflect_x", "rotate30": "rotate30"}
 REWARDS = ("sparse", "dense")
 DENSE_DATASET_FILE = "maze2d-umaze-dense.hdf5"
-
-
-def load_common():
-    """experiments/common.py, by path (config files are not imported as a package)."""
-    path = pathlib.Path(__file__).resolve().parent / "common.py"
-    spec = importlib.util.spec_from_file_location("dstacks_experiments_common", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def combinations() -> list[str]:
@@ -47,7 +40,6 @@ def combinations() -> list[str]:
 
 
 def get_config(arg: str = "unscaled,sparse") -> ml_collections.ConfigDict:
-    common = load_common()
     args = common.parse_arg(arg, ("action", "reward"), {"budget": 1.0})
     action = common.check_choice("action", args["action"], tuple(ACTIONS))
     reward = common.check_choice("reward", args["reward"], REWARDS)

@@ -16,30 +16,19 @@ Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=1.0]'.
 
 Stack: diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, guidance 1.8 / 2.2,
 temperature 0.1 / 0.5 for MDP / POMDP, horizon 100), transformer reward and action modules over
-50 past + 20 planned steps; target return per dataset (experiments/common.py).
+50 past + 20 planned steps; target return per dataset (dstacks_jax/paper_configs.py).
 
 Data: data.name='<env>-<dataset>' is looked up in the data directory ($DSTACKS_DATA or
 ~/.dstacks/data, D4RL's file names accepted); locomotion datasets are not generated on demand
 (the error says how to get one). With a D4RL file: --config.data.path=/data/hopper-medium-v2.hdf5.
 """
 
-import importlib.util
-import pathlib
-
 import ml_collections
 
-
-def load_common():
-    """experiments/common.py, by path (config files are not imported as a package)."""
-    path = pathlib.Path(__file__).resolve().parent / "common.py"
-    spec = importlib.util.spec_from_file_location("dstacks_experiments_common", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from dstacks_jax import paper_configs as common
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
-    common = load_common()
     args = common.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": 1.0})
     env, dataset = common.split_dataset_name(args["dataset"])
     pomdp = {"true": True, "1": True, "false": False, "0": False, "": False}.get(

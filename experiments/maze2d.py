@@ -17,23 +17,12 @@ generated on first use into $DSTACKS_DATA (default ~/.dstacks/data); a D4RL file
 --config.data.path=/data/maze2d-umaze-sparse-v1.hdf5.
 """
 
-import importlib.util
-import pathlib
-
 import ml_collections
 
-
-def load_common():
-    """experiments/common.py, by path (config files are not imported as a package)."""
-    path = pathlib.Path(__file__).resolve().parent / "common.py"
-    spec = importlib.util.spec_from_file_location("dstacks_experiments_common", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from dstacks_jax import paper_configs as common
 
 
 def get_config(arg: str = "umaze") -> ml_collections.ConfigDict:
-    common = load_common()
     args = common.parse_arg(arg, ("maze",), {"multi_goal": False, "budget": 1.0})
     return common.maze2d_config(args["maze"], multi_goal=args["multi_goal"],
                                 budget=args["budget"])

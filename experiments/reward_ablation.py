@@ -14,23 +14,12 @@ same stack as experiments/locomotion.py. budget scales train.steps (2e6 at 1.0) 
 checkpoint / EMA-start steps. Everything else as in experiments/locomotion.py.
 """
 
-import importlib.util
-import pathlib
-
 import ml_collections
 
-
-def load_common():
-    """experiments/common.py, by path (config files are not imported as a package)."""
-    path = pathlib.Path(__file__).resolve().parent / "common.py"
-    spec = importlib.util.spec_from_file_location("dstacks_experiments_common", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from dstacks_jax import paper_configs as common
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
-    common = load_common()
     args = common.parse_arg(arg, ("dataset",), {
         "use_reward": False, "pomdp": False, "observation": "diffusion", "action": "transformer",
         "budget": 1.0})

@@ -1,10 +1,10 @@
 """Shared builders of the paper's experiment configurations (Decision Stacks, Zhao & Grover 2023).
 
-Every paper experiment file in this directory (locomotion.py, maze2d.py, arch_grid.py,
+Every paper experiment file in experiments/ (locomotion.py, maze2d.py, arch_grid.py,
 reward_ablation.py, compositional.py) is a thin `get_config(arg)` over the functions here, so the
-hyper-parameters live in one place. Sources: /work/shared/docs/REFERENCE.md (the authors' release
-settings, which produced the paper's tables) and the paper's appendix "Hyperparameters and training
-details". Where neither states a value, the choice is ours and marked "(ours)" below.
+hyper-parameters live in one place. Sources: the authors' release settings, which produced the
+paper's tables (facts gathered in the project's reference notes), and the paper's appendix
+"Hyperparameters and training details". Where neither states a value, the choice is ours and marked "(ours)" below.
 
 The `budget` knob (a float > 0, default 1.0 = the paper's length) shortens a run: it scales
 train.steps (2e6 at budget 1), the log / checkpoint intervals, the EMA start and, for Maze2D, the
@@ -13,9 +13,6 @@ settings are never scaled, so a budget run trains the paper's model for less tim
 inside the config argument because the strict experiment parser rejects extra top-level keys:
 
     dstacks run --config experiments/locomotion.py:hopper-medium,budget=0.01
-
-Experiment files load this module by path (`load_common()` in each file) because ml_collections
-imports a config file by its path, without putting its directory on sys.path.
 """
 
 from __future__ import annotations
