@@ -44,15 +44,15 @@ def get_config() -> ml_collections.ConfigDict:
         observation=module("diffusion"), reward=module("mlp"), action=module("mlp"),
         use_reward=True, obs_horizon=128, obs_history=0, context_history=1, context_future=1,
         replan_every=1, goal_kind="hindsight", goal_obs_dims=(0, 1), goal_inpaint=True,
-        progressive_goal_rate=0.2))
+        progressive_goal_rate=0.1))
 
     # A short run: a high learning rate and an EMA over the last ~100 steps (decay 0.99 every
     # step); a slow EMA (0.995 every 10 steps) would still hold mostly untrained weights.
     optimizer = dict(learning_rate=1e-3, adam_eps=1e-8, grad_clip=0.0, ema_decay=0.99,
                      ema_every=1, ema_start=200)
     config.train = ml_collections.ConfigDict(dict(
-        steps=5000, batch_size=32, observation=dict(optimizer), reward=dict(optimizer),
-        action=dict(optimizer), log_every=100, checkpoint_every=5000, steps_per_call=50,
+        steps=3500, batch_size=32, observation=dict(optimizer), reward=dict(optimizer),
+        action=dict(optimizer), log_every=100, checkpoint_every=3500, steps_per_call=50,
         parallelism="data"))
     config.env = ml_collections.ConfigDict(dict(
         name="maze2d-umaze", pomdp="", multi_goal=False, reward="", action_transform=""))

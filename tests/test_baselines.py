@@ -128,6 +128,11 @@ def test_stack_train_seconds_sources(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     seconds, source = stack_train_seconds(str(tmp_path))
     assert seconds == pytest.approx(100 / 2.0 + 200 / 10.0) and source.startswith("metrics")
+    resumed = [{"step": 100, "steps_per_second": 2.0, "elapsed_s": 40.0},
+               {"step": 200, "steps_per_second": 2.0, "elapsed_s": 90.0},
+               {"step": 300, "steps_per_second": 5.0, "elapsed_s": 30.0}]  # resumed run
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in resumed))
+    assert stack_train_seconds(str(tmp_path)) == (120.0, "metrics.jsonl (elapsed_s)")
     (tmp_path / "train_time.json").write_text(json.dumps({"train_wall_time_s": 12.5}))
     assert stack_train_seconds(str(tmp_path)) == (12.5, "train_time.json")
     with pytest.raises(FileNotFoundError, match="metrics.jsonl"):

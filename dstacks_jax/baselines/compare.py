@@ -34,7 +34,8 @@ def stack_train_seconds(workdir: str) -> tuple[float, str]:
     """(seconds, where from) of the stack's training wall time recorded in `workdir`.
 
     Looks, in order, for a `train_wall_time_s` key in eval.json, then in train_time.json, then
-    in the last record of metrics.jsonl, and otherwise rebuilds it from metrics.jsonl: each record's (step - previous step) /
+    for loop.fit's `elapsed_s` in metrics.jsonl (summed over resumed fit calls), and otherwise
+    rebuilds it from metrics.jsonl: each record's (step - previous step) /
     steps_per_second is the wall time of that logging interval (the first one includes the
     train step's compilation; data loading and state initialisation are not counted).
     """
@@ -50,6 +51,7 @@ def stack_train_seconds(workdir: str) -> tuple[float, str]:
         raise FileNotFoundError(f"{workdir} has no recorded train time (eval.json / "
                                 f"{TRAIN_TIME_FILE} key train_wall_time_s) and no metrics.jsonl")
     total, last_step, record = 0.0, 0, None
+    elapsed_total, elapsed_last, has_elapsed = 0.0, 0.0, True
     with open(path) as f:
         for line in f:
             if not line.strip():
@@ -57,10 +59,16 @@ def stack_train_seconds(workdir: str) -> tuple[float, str]:
             record = json.loads(line)
             total += (record["step"] - last_step) / record["steps_per_second"]
             last_step = record["step"]
+            if "elapsed_s" not in record:
+                has_elapsed = False
+                continue
+            if record["elapsed_s"] < elapsed_last:  # a resumed fit call restarts its clock
+                elapsed_total += elapsed_last
+            elapsed_last = record["elapsed_s"]
     if record is None or last_step == 0:
         raise ValueError(f"{path} has no training records")
-    if record.get("train_wall_time_s") is not None:  # cumulative time, if the loop records it
-        return float(record["train_wall_time_s"]), "metrics.jsonl (train_wall_time_s)"
+    if has_elapsed:  # loop.fit's own clock (per fit call), summed over resumed calls
+        return elapsed_total + elapsed_last, "metrics.jsonl (elapsed_s)"
     return total, "metrics.jsonl (sum of logging intervals)"
 
 
