@@ -105,6 +105,7 @@ class StackConfig:
     goal_obs_dims: tuple[int, ...] = ()  # observation dims the goal vector lives in (Maze2D: (0, 1))
     goal_inpaint: bool = False  # inpaint the goal into the last plan positions (Maze2D)
     progressive_goal_rate: float = 0.0  # extra goal-inpainted positions per env step (0 = off)
+    goal_rest_dims: tuple[int, ...] = ()  # dims pinned to 0 (env units) where the goal is inpainted
 
     @property
     def context_length(self) -> int:
@@ -227,6 +228,10 @@ def validate_stack(cfg: StackConfig) -> StackConfig:
         raise ConfigError(f"goal_obs_dims={cfg.goal_obs_dims} out of range for obs_dim={cfg.obs_dim}")
     if cfg.goal_inpaint and cfg.goal_kind == "return":
         raise ConfigError("goal_inpaint needs a positional goal (goal_kind 'dataset' or 'hindsight')")
+    if cfg.goal_rest_dims and not cfg.goal_inpaint:
+        raise ConfigError("goal_rest_dims needs goal_inpaint=True")
+    if any(not 0 <= d < cfg.obs_dim for d in cfg.goal_rest_dims):
+        raise ConfigError(f"goal_rest_dims={cfg.goal_rest_dims} out of range for obs_dim={cfg.obs_dim}")
     if cfg.goal_inpaint and cfg.observation.kind != "diffusion":
         raise ConfigError("goal_inpaint needs a diffusion observation module")
     for name in ("observation", "reward", "action"):

@@ -185,9 +185,11 @@ class DecisionStack:
         if cfg.goal_inpaint:
             count = 1 + jnp.floor(state.t * cfg.progressive_goal_rate).astype(jnp.int32)
             count = jnp.clip(count, 1, horizon - q - 1)
-            extra_mask = goal_mask(cfg, count)[None]
-            extra_values = jnp.zeros((1, horizon, cfg.obs_dim)).at[
-                ..., jnp.asarray(cfg.goal_obs_dims)].set(goal)
+            extra_mask = goal_mask(cfg, count, cfg.goal_obs_dims + cfg.goal_rest_dims)[None]
+            # At rest on the goal (e.g. Maze2D velocities 0, in env units, then normalised).
+            target = self.normalizers.observations.normalize(jnp.zeros((cfg.obs_dim,)))
+            target = target.at[jnp.asarray(cfg.goal_obs_dims)].set(goal)
+            extra_values = jnp.broadcast_to(target, (1, horizon, cfg.obs_dim))
         previous = shift = None
         if warm:
             window_start = jnp.maximum(state.t - cfg.obs_history, 0)

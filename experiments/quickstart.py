@@ -44,7 +44,7 @@ def get_config() -> ml_collections.ConfigDict:
         observation=module("diffusion"), reward=module("mlp"), action=module("mlp"),
         use_reward=True, obs_horizon=128, obs_history=0, context_history=1, context_future=1,
         replan_every=1, goal_kind="hindsight", goal_obs_dims=(0, 1), goal_inpaint=True,
-        progressive_goal_rate=0.1))
+        progressive_goal_rate=0.1, goal_rest_dims=()))
 
     # A short run: a high learning rate and an EMA over the last ~100 steps (decay 0.99 every
     # step); a slow EMA (0.995 every 10 steps) would still hold mostly untrained weights.

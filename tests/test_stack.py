@@ -168,7 +168,8 @@ def test_warm_start_planner_runs(key):
 
 def test_goal_inpainting_fixes_the_plan_end(key):
     cfg = tiny_stack_config("diffusion", "mlp", "mlp", goal_dim=2, goal_kind="hindsight",
-                            goal_obs_dims=(0, 1), goal_inpaint=True, progressive_goal_rate=0.5)
+                            goal_obs_dims=(0, 1), goal_inpaint=True, progressive_goal_rate=0.5,
+                            goal_rest_dims=(2,))
     stack, _ = _build(cfg)
     params = stack.init_params(key)
     goal = jnp.asarray([0.3, -0.1])
@@ -180,6 +181,9 @@ def test_goal_inpainting_fixes_the_plan_end(key):
     np.testing.assert_array_equal(np.asarray(state.plan[-2:, :2]),
                                   np.broadcast_to(np.asarray(model_goal), (2, 2)))
     assert not np.allclose(np.asarray(state.plan[-3, :2]), np.asarray(model_goal))
+    # goal_rest_dims: dim 2 is pinned to 0 in env units at the same positions.
+    rest = stack.normalizers.observations.normalize(jnp.zeros(3))[2]
+    np.testing.assert_array_equal(np.asarray(state.plan[-2:, 2]), np.full(2, np.asarray(rest)))
 
 
 def test_bad_inputs_have_clear_errors(key):

@@ -18,10 +18,12 @@ from dstacks_jax.modules.sequence_diffusion import make_sequence_diffusion
 from dstacks_jax.nets import CausalTransformer
 
 
-def goal_mask(cfg: StackConfig, num_goal_positions: jax.Array | int) -> jax.Array:
-    """[H, obs_dim] bool: the goal dims of the last `num_goal_positions` plan positions."""
+def goal_mask(cfg: StackConfig, num_goal_positions: jax.Array | int,
+              dims: tuple[int, ...] | None = None) -> jax.Array:
+    """[H, obs_dim] bool: `dims` (default the goal dims) of the last `num_goal_positions`
+    plan positions."""
     positions = jnp.arange(cfg.obs_horizon) >= cfg.obs_horizon - num_goal_positions
-    dims = np.isin(np.arange(cfg.obs_dim), cfg.goal_obs_dims)
+    dims = np.isin(np.arange(cfg.obs_dim), cfg.goal_obs_dims if dims is None else dims)
     return positions[:, None] & dims[None, :]
 
 
