@@ -102,12 +102,7 @@ def make_bc_data(episodes: Episodes, normalizers: DataNormalizers, goal_source: 
     goal_obs_dims: the observation dims a goal corresponds to (default: normalizers.goal_obs_dims);
     required unless goal_source == "none".
     """
-    if goal_source not in GOAL_SOURCES:
-        raise ValueError(f"goal_source must be one of {GOAL_SOURCES}, got {goal_source!r}")
-    dims = tuple(goal_obs_dims if goal_obs_dims is not None else normalizers.goal_obs_dims or ())
-    if goal_source != "none" and not dims:
-        raise ValueError(f"goal_source={goal_source!r} needs goal_obs_dims (e.g. (0, 1) for "
-                         "Maze2D's x, y); got none on the call or the normalizers")
+    dims = _goal_dims(goal_source, goal_obs_dims, normalizers)
     if goal_source == "dataset" and episodes.goals is None:
         raise ValueError("goal_source='dataset' but the episodes have no goals; use 'hindsight'")
     obs = np.asarray(normalizers.observations.normalize(episodes.observations), np.float32)
@@ -124,6 +119,18 @@ def make_bc_data(episodes: Episodes, normalizers: DataNormalizers, goal_source: 
     return BCData(observations=jnp.asarray(obs), actions=jnp.asarray(act),
                   goals=jnp.asarray(goals), last_row=jnp.asarray(last, jnp.int32),
                   goal_source=goal_source, goal_obs_dims=dims)
+
+
+def _goal_dims(goal_source: str, goal_obs_dims: tuple[int, ...] | None,
+               normalizers: DataNormalizers) -> tuple[int, ...]:
+    """The goal's observation dims (given, else the normalizers'); checks the goal source."""
+    if goal_source not in GOAL_SOURCES:
+        raise ValueError(f"goal_source must be one of {GOAL_SOURCES}, got {goal_source!r}")
+    dims = tuple(goal_obs_dims if goal_obs_dims is not None else normalizers.goal_obs_dims or ())
+    if goal_source != "none" and not dims:
+        raise ValueError(f"goal_source={goal_source!r} needs goal_obs_dims (e.g. (0, 1) for "
+                         "Maze2D's x, y); got none on the call or the normalizers")
+    return dims
 
 
 def _network(cfg: BCConfig, act_dim: int) -> MLP:
@@ -224,11 +231,7 @@ def train_bc(data: BCData, cfg: BCConfig, key: jax.Array, *, steps: int | None =
 def bc_policy(params: dict, cfg: BCConfig, normalizers: DataNormalizers, goal_source: str,
               goal_obs_dims: tuple[int, ...] | None = None) -> Policy:
     """The fitted MLP as an `envs.Policy` (stateless; the env goal is in env coordinates)."""
-    if goal_source not in GOAL_SOURCES:
-        raise ValueError(f"goal_source must be one of {GOAL_SOURCES}, got {goal_source!r}")
-    dims = tuple(goal_obs_dims if goal_obs_dims is not None else normalizers.goal_obs_dims or ())
-    if goal_source != "none" and not dims:
-        raise ValueError(f"goal_source={goal_source!r} needs goal_obs_dims")
+    dims = _goal_dims(goal_source, goal_obs_dims, normalizers)
     act_dim = _feature_size(normalizers.actions)
     net = _network(cfg, act_dim)
 

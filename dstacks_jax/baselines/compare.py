@@ -108,8 +108,8 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
     from dstacks_jax.checkpoints import load_checkpoint
     from dstacks_jax.data.episodes import split_by_episode
     from dstacks_jax.envs import plots
-    from dstacks_jax.experiment import (load_experiment_episodes, make_experiment_env,
-                                        parse_experiment)
+    from dstacks_jax.experiment import (adapt_dataset_to_env, load_experiment_episodes,
+                                        make_experiment_env, parse_experiment)
 
     experiment, _ = parse_experiment(config)
     _check_same_run(config, workdir)
@@ -125,7 +125,8 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
 
     stack, _, _, _ = load_checkpoint(os.path.join(workdir, "checkpoints"))
     normalizers, stack_cfg = stack.normalizers, stack.config
-    episodes = load_experiment_episodes(experiment.data)
+    # The same view of the data the stack trained on (POMDP occlusion, transformed actions).
+    episodes = adapt_dataset_to_env(load_experiment_episodes(experiment.data), experiment)
     train_episodes, _ = split_by_episode(episodes, experiment.data.val_fraction,
                                          experiment.data.split_seed)
     if goal_source is None:
