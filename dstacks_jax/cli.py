@@ -32,6 +32,8 @@ config_flags.DEFINE_config_file("config", None, "experiment file (a get_config()
                                 lock_config=True)
 flags.DEFINE_string("workdir", None, "work directory (default: workdirs/<config file name>)")
 flags.DEFINE_bool("overwrite", False, "delete the work directory first instead of resuming")
+flags.DEFINE_bool("progress", True, "progress bars on stderr for data generation, training and "
+                  "evaluation (--noprogress or --progress=false: off)")
 for _role in ("observation", "reward", "action"):
     flags.DEFINE_string(f"{_role}_checkpoint", None,
                         f"evaluate: take the {_role} module from this checkpoint directory")
@@ -90,7 +92,10 @@ def _train() -> str:
         print(f"step {record['step']}: {losses} ({record['steps_per_second']:.1f} steps/s)",
               flush=True)
 
-    stack, state = train_experiment(FLAGS.config, workdir, on_log=on_log)
+    # With progress on, the bar carries the losses; a line per log step would break its redraws.
+    stack, state = train_experiment(FLAGS.config, workdir,
+                                    on_log=None if FLAGS.progress else on_log,
+                                    show_progress=FLAGS.progress)
     print(f"trained to step {int(state.step)}; checkpoints in {os.path.join(workdir, 'checkpoints')}")
     _LAST_TRAINED[:] = [stack, state]
     return workdir
@@ -104,7 +109,7 @@ def _evaluate_workdir(workdir: str, stack=None, params=None, step=None) -> None:
     if stack is None:
         stack, state, _, meta = load_checkpoint(os.path.join(workdir, "checkpoints"))
         params, step = stack_params(state, experiment.eval.use_ema), meta["step"]
-    report = evaluate_stack(stack, params, experiment, workdir, step)
+    report = evaluate_stack(stack, params, experiment, workdir, step, progress=FLAGS.progress)
     print(f"{report['env']}: normalised score {report['score_mean']:.1f} "
           f"+- {report['score_stderr']:.1f} over {report['num_episodes']} episodes "
           f"({report['wall_time_s']:.0f} s, {report['backend']} physics); "
@@ -139,13 +144,11 @@ def _evaluate() -> None:
 
 def _datagen() -> None:
     from dstacks_jax.datagen import run_datagen
+    from dstacks_jax.monitoring.progress import Progress
 
-    def progress(done: int, total: int) -> None:
-        print(f"\rgenerated {done:,} / {total:,} steps ({100 * done / total:.0f}%)", end="",
-              flush=True, file=sys.stderr)
-
-    path = run_datagen(FLAGS.config, progress=progress)
-    print(f"\nwrote {path}")
+    with Progress(0, "datagen", enabled=FLAGS.progress) as bar:
+        path = run_datagen(FLAGS.config, progress=bar)
+    print(f"wrote {path}")
 
 
 RUNNERS = {"run": _run_all, "train": _train, "evaluate": _evaluate, "datagen": _datagen}

@@ -143,18 +143,29 @@ def adapt_dataset_to_env(episodes: Episodes, experiment: ExperimentConfig) -> Ep
 
 
 def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] | None = None,
-                     progress: Callable[[int, int], None] | None = None
-                     ) -> tuple[DecisionStack, TrainState]:
-    """Loads / generates data, fits normalisers, trains the three modules; resumes in `workdir`."""
+                     progress: Callable[[int, int], None] | None = None, *,
+                     show_progress: bool = False) -> tuple[DecisionStack, TrainState]:
+    """Loads / generates data, fits normalisers, trains the three modules; resumes in `workdir`.
+
+    progress: callback (steps_done, total_steps) of dataset generation, if any happens.
+    show_progress: progress bars on stderr for data generation (unless `progress` is given) and
+    training. Writes <workdir>/learning_curves.png after training (from metrics.jsonl).
+    """
+    from dstacks_jax.monitoring.curves import save_learning_curves
+    from dstacks_jax.monitoring.progress import Progress
+
     experiment, stack_fields = parse_experiment(config)
-    episodes = adapt_dataset_to_env(load_experiment_episodes(experiment.data, progress),
-                                    experiment)
+    with Progress(0, "datagen", enabled=show_progress and progress is None) as datagen_bar:
+        episodes = load_experiment_episodes(
+            experiment.data, progress or (datagen_bar if show_progress else None))
+    episodes = adapt_dataset_to_env(episodes, experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
     stack = DecisionStack(stack_config, train_data.normalizers)
     _write_resolved_config(workdir, experiment, stack_config)
     state = fit(stack, experiment.train, train_data, jax.random.PRNGKey(experiment.seed), workdir,
-                validation=val_data, on_log=on_log)
+                validation=val_data, on_log=on_log, progress=show_progress)
+    save_learning_curves(workdir)
     return stack, state
 
 
@@ -216,11 +227,15 @@ def make_experiment_env(experiment: ExperimentConfig):
 
 
 def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentConfig,
-                   workdir: str | None = None, step: int | None = None) -> dict:
-    """Batched closed-loop evaluation; writes eval.json (and plots) into `workdir` if given."""
+                   workdir: str | None = None, step: int | None = None, *,
+                   progress: bool = False) -> dict:
+    """Batched closed-loop evaluation; writes eval.json (and plots) into `workdir` if given, and
+    score_mean / score_stderr / return_mean to its TensorBoard log at training `step` if given.
 
-
+    progress: a bar on stderr over the rollout's time steps (host callbacks from the scan).
+    """
     from dstacks_jax.envs.evaluate import make_evaluate
+    from dstacks_jax.monitoring.progress import Progress
 
     env = make_experiment_env(experiment)
     cfg = stack.config
@@ -231,10 +246,13 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
             f"({cfg.obs_dim}, {cfg.act_dim})")
     ecfg = experiment.eval
     policy = stack.as_policy(params, ecfg.target_return)
+    bar = Progress(ecfg.max_steps or env.episode_length, "evaluate", enabled=progress)
     run = make_evaluate(policy, env, ecfg.num_episodes, max_steps=ecfg.max_steps or None,
-                        backend=ecfg.backend, return_trajectories=True)
+                        backend=ecfg.backend, return_trajectories=True,
+                        progress=bar if progress else None)
     start = time.perf_counter()
-    result = run(jax.random.PRNGKey(ecfg.seed))
+    with bar:
+        result = run(jax.random.PRNGKey(ecfg.seed))
     wall = time.perf_counter() - start
     report = {
         "env": env_name_for(experiment), "step": step, "num_episodes": ecfg.num_episodes,
@@ -251,7 +269,20 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
         with open(os.path.join(workdir, EVAL_FILE), "w") as f:
             json.dump(report, f, indent=2)
         _plot_evaluation(workdir, experiment, result, report)
+        if step is not None:
+            _log_evaluation(workdir, report)
     return report
+
+
+def _log_evaluation(workdir: str, report: dict) -> None:
+    """eval/score_mean, eval/score_stderr, eval/return_mean at the training step (a new event
+    file next to the training ones, without a SessionLog START: it must purge nothing)."""
+    from dstacks_jax.loop import TENSORBOARD_DIR
+    from dstacks_jax.monitoring.tensorboard import SummaryWriter
+
+    with SummaryWriter(os.path.join(workdir, TENSORBOARD_DIR)) as writer:
+        writer.scalars({f"eval/{k}": report[k]
+                        for k in ("score_mean", "score_stderr", "return_mean")}, report["step"])
 
 
 def _plot_evaluation(workdir: str, experiment: ExperimentConfig, result, report: dict) -> None:

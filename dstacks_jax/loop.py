@@ -1,4 +1,11 @@
-"""The outer training loop: jitted fused steps, metrics to JSONL, orbax checkpoints, exact resume."""
+"""The outer training loop: jitted fused steps, metrics to JSONL and TensorBoard, orbax checkpoints,
+exact resume.
+
+On resume, metrics.jsonl drops the records after the checkpoint step (they are redone), and the
+TensorBoard writer opens a NEW event file that starts with a SessionLog START at the first step
+it will log: TensorBoard then hides the events of earlier files from that step on (steps a
+crashed run logged but never checkpointed), so each step shows the value of the run that kept it.
+"""
 
 from __future__ import annotations
 
@@ -13,21 +20,27 @@ import numpy as np
 from dstacks_jax.checkpoints import latest_step, load_checkpoint, save_checkpoint
 from dstacks_jax.configs import TrainConfig, to_dict, validate_train
 from dstacks_jax.data.windows import WindowedDataset
+from dstacks_jax.monitoring.progress import Progress
+from dstacks_jax.monitoring.tensorboard import SummaryWriter
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.train import (TrainingError, TrainState, check_finite, data_mesh,
                                init_train_state, make_module_parallel_step, make_train_step)
 
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
+TENSORBOARD_DIR = "tensorboard"
 
 
 def fit(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, key: jax.Array,
         workdir: str, *, validation: WindowedDataset | None = None,
-        on_log: Callable[[dict], None] | None = None) -> TrainState:
+        on_log: Callable[[dict], None] | None = None, progress: bool = False) -> TrainState:
     """Trains all modules for `cfg.steps` steps, resuming from `workdir` if it holds a checkpoint.
 
     Resuming restores params, EMA, optimizer states, step and RNG, so an interrupted run continues
-    with exactly the updates an uninterrupted one makes.
+    with exactly the updates an uninterrupted one makes. Every `cfg.log_every` steps a record
+    goes to <workdir>/metrics.jsonl and its numbers to TensorBoard (<workdir>/tensorboard, same
+    tags as the JSON keys). progress: a bar on stderr, updated at those logging steps only (the
+    loop syncs with the device there anyway).
     """
     validate_train(cfg)
     os.makedirs(workdir, exist_ok=True)
@@ -38,26 +51,53 @@ def fit(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, key: j
     step_fn, state, data = _step_function(stack, cfg, state, dataset)
     validation_fn = _validation_function(stack, cfg, validation)
     start_time = last_time = time.perf_counter()
-    last_step = int(state.step)
-    while int(state.step) < cfg.steps:
-        state, metrics = step_fn(state, data)
-        step = int(state.step)
-        if step % cfg.log_every == 0 or step >= cfg.steps:
-            check_finite(state)
-            now = time.perf_counter()
-            record = {"step": step, "steps_per_second": (step - last_step) / (now - last_time),
-                      "elapsed_s": now - start_time,  # wall time of this fit call so far
-                      **_flatten(jax.device_get(metrics))}
-            if validation_fn is not None:
-                record.update(validation_fn(state, step))
-            _append_jsonl(metrics_path, record)
-            if on_log is not None:
-                on_log(record)
-            last_time, last_step = now, step
-        if step % cfg.checkpoint_every == 0 or step >= cfg.steps:
-            check_finite(state)
-            save_checkpoint(checkpoint_dir, state, stack, cfg)
+    resume_step = last_step = int(state.step)
+    bar = Progress(cfg.steps, "train", enabled=progress, initial=resume_step)
+    writer = None  # opened at the first record: a finished run resumed writes no empty file
+    try:
+        while int(state.step) < cfg.steps:
+            state, metrics = step_fn(state, data)
+            step = int(state.step)
+            if step % cfg.log_every == 0 or step >= cfg.steps:
+                check_finite(state)
+                now = time.perf_counter()
+                record = {"step": step, "steps_per_second": (step - last_step) / (now - last_time),
+                          "elapsed_s": now - start_time,  # wall time of this fit call so far
+                          **_flatten(jax.device_get(metrics))}
+                if validation_fn is not None:
+                    record.update(validation_fn(state, step))
+                _append_jsonl(metrics_path, record)
+                if writer is None:
+                    writer = SummaryWriter(os.path.join(workdir, TENSORBOARD_DIR),
+                                           start_step=resume_step + 1)
+                writer.scalars(_numeric(record), step)
+                writer.flush()
+                bar.update(step, **_loss_postfix(record))
+                if on_log is not None:
+                    on_log(record)
+                last_time, last_step = now, step
+            if step % cfg.checkpoint_every == 0 or step >= cfg.steps:
+                check_finite(state)
+                save_checkpoint(checkpoint_dir, state, stack, cfg)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
     return state
+
+
+def _numeric(record: dict) -> dict:
+    """The TensorBoard scalars of a metrics record: every number but the step."""
+    return {k: v for k, v in record.items()
+            if k != "step" and isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
+def _loss_postfix(record: dict) -> dict:
+    """{"observation": loss, "reward": ..., "action": ...}: what the progress bar shows."""
+    losses = {k.split("/")[1]: v for k, v in record.items()
+              if k.startswith("train/") and k.endswith("/loss")}
+    order = {"observation": 0, "reward": 1, "action": 2}
+    return dict(sorted(losses.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])))
 
 
 def _initial_state(stack, cfg, key, checkpoint_dir) -> TrainState:

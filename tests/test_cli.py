@@ -12,6 +12,7 @@ import pytest
 
 from dstacks_jax.configs import ConfigError, EnvConfig, ExperimentConfig
 from dstacks_jax.experiment import occlude_for_env
+from dstacks_jax.monitoring import read_scalars
 from dstacks_jax.testing import synthetic_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -41,6 +42,16 @@ def _logged_steps(workdir) -> list[int]:
     return [json.loads(line)["step"] for line in lines]
 
 
+def _assert_tensorboard_has_train_losses(workdir, steps: list[int]) -> None:
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    scalars = read_scalars(str(workdir / "tensorboard"))
+    for role in ("observation", "reward", "action"):
+        tag = f"train/{role}/loss"
+        assert [s for s, _ in scalars[tag]] == steps, tag
+        np.testing.assert_allclose([v for _, v in scalars[tag]], [r[tag] for r in records],
+                                   rtol=1e-6)
+
+
 def test_run_writes_every_output_and_resumes(tmp_path):
     workdir = tmp_path / "work"
     result = _dstacks("run", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
@@ -54,12 +65,19 @@ def test_run_writes_every_output_and_resumes(tmp_path):
     assert report["lengths"] == [6, 6, 6] and report["step"] == 4
     steps = _logged_steps(workdir)
     assert steps == [2, 4]
+    _assert_tensorboard_has_train_losses(workdir, [2, 4])
+    assert (workdir / "learning_curves.png").exists()
+    assert read_scalars(str(workdir / "tensorboard"))["eval/score_mean"] == [
+        (4, pytest.approx(report["score_mean"], rel=1e-6))]
+    assert "train 100% 4/4" in result.stderr  # progress on by default (plain lines: not a TTY)
     # A second run with more steps resumes from step 4 instead of starting over.
     again = _dstacks("train", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
-                     "--config.train.steps=6", data_dir=tmp_path / "data")
+                     "--config.train.steps=6", "--noprogress", data_dir=tmp_path / "data")
     assert again.returncode == 0, again.stderr[-3000:]
     steps = _logged_steps(workdir)
     assert steps == [2, 4, 6]
+    _assert_tensorboard_has_train_losses(workdir, [2, 4, 6])  # a new file, no step twice
+    assert "train " not in again.stderr and "step 6:" in again.stdout
     # A stack assembled from module checkpoints (here all three from the same run) evaluates.
     checkpoints = workdir / "checkpoints"
     combined = _dstacks("evaluate", f"--config={QUICKSTART}", f"--workdir={tmp_path / 'mix'}",
