@@ -15,3 +15,5 @@ timeout 100 python3 -m benchmarks.sampler --preset=paper --dtypes=bfloat16 \
     --out="$OUT/sampler_bf16.json" 2>&1 | tee "$OUT/sampler_bf16.log" | tail -20
 timeout 150 python3 -m benchmarks.train --preset=paper --train_batch_sizes=32,256 \
     --repeats=5 --out="$OUT/train.json" 2>&1 | tee "$OUT/train.log" | tail -20
+timeout 280 python3 -m benchmarks.evaluate --preset=paper --eval_samplers=ddpm:30,warm20:500 \
+    --eval_seeds=1024 --sweep_max_steps=5 --out="$OUT/evaluate.json" 2>&1 | tee "$OUT/evaluate.log" | tail -20

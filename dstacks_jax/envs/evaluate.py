@@ -13,15 +13,33 @@ Physics backend ("auto" picks by platform, `choose_backend`):
       maze2d  N=1/16/64/256: mjx 9,888 / 47,796 / 64,596 / 16,299;  cpu 6,452 / 43,778 / 76,501 / 96,469
     and the first call compiles in ~1 s (cpu) vs 6-60 s (mjx). So "auto" takes "cpu"
     on a CPU platform and "mjx" on GPU / TPU.
+
+Several devices (`devices=`; issues 3 and 7). `devices=None` (the default) is the single-device
+path above. `devices="all"` (every device of `jax.devices()`) or a sequence of devices shards the
+episodes along their axis over a 1-D mesh (axis "episodes"): the per-episode reset, policy-init
+and per-step keys are drawn exactly as the single-device run draws them, placed with a
+`NamedSharding`, and one `shard_map` runs the same scan on each device's slice, so the results
+equal the single-device run's within float tolerance. Returns / lengths come back as host arrays
+of shape [N]; trajectories are global [N, ...] jax.Arrays (sharded over the mesh when N is a
+multiple of the device count). Rules:
+  * N not a multiple of the device count: the batch is padded to the next multiple with copies
+    of the first episodes' keys; the extra episodes run and are dropped from the result (so
+    e.g. 15 episodes spread over 8 GPUs as 16).
+  * backend "cpu" with more than one device is a ValueError: its physics runs on the host
+    through one callback whatever the mesh, so sharding would only add transfers. "auto" with
+    more than one device picks "mjx" (also on a CPU platform: that is what the devices are for).
+  * One device (a one-element sequence, or "all" on a one-device machine) is the single-device
+    path, run on that device.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dstacks_jax.envs.physics import PHYSICS_NAMES
 from dstacks_jax.envs.scores import canonical_env_name, normalized_score
@@ -87,9 +105,11 @@ def _with_backend(env, backend: str):
     return env
 
 
-def _rollout_fn(policy: Policy, env, num_episodes: int, max_steps: int, keep_traj: bool):
+def _rollout_fn(policy: Policy, env, num_episodes: int, max_steps: int, keep_traj: bool,
+                progress: Callable[[int, int], None] | None = None):
     """Returns rollout(key) -> (returns [N], lengths [N], Trajectories | None)."""
     n = num_episodes
+    report = _progress_reporter(progress, max_steps)
     act = jax.vmap(policy.act)
     env_step = jax.vmap(env.step)
 
@@ -111,6 +131,7 @@ def _rollout_fn(policy: Policy, env, num_episodes: int, max_steps: int, keep_tra
             out = (states.obs, actions, reward, done_new) if keep_traj else None
             carry = (nxt, pstate, done_new, ret + reward, length + alive.astype(jnp.int32),
                      nxt.reward)
+            report(t)
             return carry, out
 
         init = (states, pstate, jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32),
@@ -125,6 +146,24 @@ def _rollout_fn(policy: Policy, env, num_episodes: int, max_steps: int, keep_tra
     return rollout
 
 
+def _progress_reporter(progress: Callable[[int, int], None] | None, max_steps: int
+                       ) -> Callable[[jax.Array], None]:
+    """report(t) inside the scan: progress(t + 1, max_steps) on the host about 50 times per
+    rollout (a `jax.debug.callback` under `lax.cond`); nothing at all when progress is None."""
+    if progress is None:
+        return lambda t: None
+    every = max(1, max_steps // 50)
+
+    def on_host(t) -> None:
+        progress(int(t) + 1, max_steps)
+
+    def report(t: jax.Array) -> None:
+        due = ((t + 1) % every == 0) | (t + 1 == max_steps)
+        jax.lax.cond(due, lambda: jax.debug.callback(on_host, t), lambda: None)
+
+    return report
+
+
 def _scores(env_name: str, returns: np.ndarray) -> np.ndarray:
     try:
         canonical_env_name(env_name)
@@ -134,9 +173,22 @@ def _scores(env_name: str, returns: np.ndarray) -> np.ndarray:
 
 
 def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | None = None,
-                  backend: str = "auto", return_trajectories: bool = False
+                  backend: str = "auto", return_trajectories: bool = False,
+                  devices: Sequence[jax.Device] | str | None = None,
+                  progress: Callable[[int, int], None] | None = None
                   ) -> Callable[[jax.Array], EvalResult]:
-    """Builds (and jits once) evaluate_fn(key) -> EvalResult; reuse it to avoid recompiles."""
+    """Builds (and jits once) evaluate_fn(key) -> EvalResult; reuse it to avoid recompiles.
+
+    devices: None (one device, the default), "all" or a sequence of devices to shard the
+    episodes over (see the module docstring).
+    progress: optional host callback progress(steps_done, max_steps), called from inside the
+    jitted scan about 50 times per rollout (possibly out of order); results are unchanged.
+    Single-device path only for now (ignored with `devices`).
+    """
+    if devices is not None:
+        return _make_sharded_evaluate(policy, env, num_episodes, max_steps=max_steps,
+                                      backend=backend, return_trajectories=return_trajectories,
+                                      devices=devices)
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     max_steps = env.episode_length if max_steps is None else int(max_steps)
@@ -144,7 +196,8 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     physics = choose_backend(backend)
     env = _with_backend(env, physics)
-    rollout = jax.jit(_rollout_fn(policy, env, num_episodes, max_steps, return_trajectories))
+    rollout = jax.jit(_rollout_fn(policy, env, num_episodes, max_steps, return_trajectories,
+                                  progress))
     name = getattr(env, "name", "")
 
     def evaluate_fn(key: jax.Array) -> EvalResult:
@@ -160,17 +213,223 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
 
 def evaluate(policy: Policy, env, num_episodes: int, key: jax.Array, *,
              max_steps: int | None = None, backend: str = "auto",
-             return_trajectories: bool = False) -> EvalResult:
+             return_trajectories: bool = False,
+             devices: Sequence[jax.Device] | str | None = None) -> EvalResult:
     """Runs `num_episodes` episodes of `policy` in `env` in one jitted scan.
 
     backend: "auto" | "mjx" | "cpu" (see module docstring). max_steps defaults to
-    env.episode_length. Returns per-episode returns / lengths / normalised scores, their
+    env.episode_length. devices: None (one device) | "all" | a sequence of devices to shard
+    the episodes over. Returns per-episode returns / lengths / normalised scores, their
     mean and standard error, and optionally the trajectories.
     """
     fn = make_evaluate(policy, env, num_episodes, max_steps=max_steps, backend=backend,
-                       return_trajectories=return_trajectories)
+                       return_trajectories=return_trajectories, devices=devices)
     return fn(key)
 
 
-__all__ = ["BACKENDS", "EvalResult", "Policy", "Trajectories", "choose_backend", "evaluate",
-           "make_evaluate"]
+# ---------------------------------------------------------------------------------------------
+# Episodes sharded over several devices (`devices=`; module docstring)
+
+EPISODE_AXIS = "episodes"
+
+
+def resolve_devices(devices: Sequence[jax.Device] | str | None) -> list[jax.Device] | None:
+    """None -> None; "all" -> jax.devices(); a sequence -> its devices (non-empty, distinct)."""
+    if devices is None:
+        return None
+    if isinstance(devices, str):
+        if devices != "all":
+            raise ValueError(f'devices must be None, "all" or a sequence of jax.Device, '
+                             f'got {devices!r}')
+        return list(jax.devices())
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must not be empty (pass None for the default device)")
+    bad = [d for d in devices if not isinstance(d, jax.Device)]
+    if bad:
+        raise ValueError(f"devices must be jax.Device objects, got {bad[0]!r}")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices must be distinct, got {devices}")
+    return devices
+
+
+def sharded_backend(backend: str, num_devices: int) -> str:
+    """The physics backend of a run over `num_devices` > 1 devices: "mjx" (see module docstring)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "cpu":
+        raise ValueError(
+            f"backend='cpu' steps MuJoCo C on the host through one callback, so sharding it "
+            f"over {num_devices} devices gains nothing; pass backend='mjx' (or 'auto') to shard, "
+            f"or devices=None to run the cpu backend")
+    return "mjx"
+
+
+def padded_episodes(num_episodes: int, num_devices: int) -> int:
+    """The smallest multiple of `num_devices` >= `num_episodes` (the episodes actually run)."""
+    return -(-num_episodes // num_devices) * num_devices
+
+
+def _episode_keys_fn(num_episodes: int, padded: int, max_steps: int):
+    """keys(key) -> (reset [P], init [P], step [P, T]) keys, P = `padded`.
+
+    The first `num_episodes` rows are the keys the single-device rollout draws (same splits,
+    same fold_in per step); the padding rows repeat the first episodes' keys.
+    """
+    n = num_episodes
+
+    def keys(key: jax.Array):
+        k_reset, k_init, k_act = jax.random.split(key, 3)
+        per_step = jax.vmap(lambda t: jax.random.split(jax.random.fold_in(k_act, t), n))(
+            jnp.arange(max_steps))
+        out = (jax.random.split(k_reset, n), jax.random.split(k_init, n),
+               jnp.swapaxes(per_step, 0, 1))
+        rows = jnp.arange(padded) % n
+        return jax.tree.map(lambda x: x[rows], out)
+
+    return keys
+
+
+def _local_rollout_fn(policy: Policy, env, max_steps: int, keep_traj: bool):
+    """rollout(reset_keys [M], init_keys [M], step_keys [M, T]) -> (returns [M], lengths [M],
+    Trajectories | None): the single-device scan of `_rollout_fn` on one device's M episodes,
+    its keys given instead of drawn."""
+    act = jax.vmap(policy.act)
+    env_step = jax.vmap(env.step)
+
+    def rollout(reset_keys: jax.Array, init_keys: jax.Array, step_keys: jax.Array):
+        m = reset_keys.shape[0]
+        states = jax.vmap(env.reset)(reset_keys)
+        goals = states.info["goal"]
+        pstate = jax.vmap(policy.init)(states.obs, goals, init_keys)
+
+        def body(carry, keys):
+            states, pstate, done, ret, length, previous_reward = carry
+            actions, pstate = act(pstate, states.obs, goals, keys, previous_reward)
+            nxt = env_step(states, actions)
+            alive = ~done
+            reward = jnp.where(alive, nxt.reward, 0.0)
+            done_new = done | (nxt.done > 0)
+            out = (states.obs, actions, reward, done_new) if keep_traj else None
+            return (nxt, pstate, done_new, ret + reward, length + alive.astype(jnp.int32),
+                    nxt.reward), out
+
+        init = (states, pstate, jnp.zeros((m,), bool), jnp.zeros((m,), jnp.float32),
+                jnp.zeros((m,), jnp.int32), jnp.zeros((m,), jnp.float32))
+        (_, _, _, returns, lengths, _), out = jax.lax.scan(body, init,
+                                                           jnp.swapaxes(step_keys, 0, 1))
+        traj = None
+        if keep_traj:
+            obs, actions, rewards, dones = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
+            traj = Trajectories(obs, actions, rewards, dones, goals)
+        return returns, lengths, traj
+
+    return rollout
+
+
+class RolloutProgram(NamedTuple):
+    """The jittable rollout behind make_evaluate, for callers that compile ahead of time or
+    count traces (benchmarks/evaluate.py).
+
+    prepare(key) -> args of fn: (key,) on one device; on several, the episode keys placed with
+      NamedSharding(mesh, P("episodes")) (a jitted function).
+    fn(*args) -> (returns [P], lengths [P], Trajectories | None): pure, not jitted.
+    in_shardings, out_shardings: for jax.jit (None on one device).
+    padded: P, the episodes run (num_episodes rounded up to a multiple of num_devices; the
+      first num_episodes are the single-device run's).
+    """
+
+    prepare: Callable[[jax.Array], tuple]
+    fn: Callable
+    in_shardings: Any
+    out_shardings: Any
+    padded: int
+    num_devices: int
+    backend: str
+
+    def jit(self, wrap: Callable[[Callable], Callable] | None = None) -> Callable:
+        """jax.jit of fn (wrapped first by `wrap`, e.g. a trace counter) with its shardings."""
+        fn = self.fn if wrap is None else wrap(self.fn)
+        if self.in_shardings is None:
+            return jax.jit(fn)
+        return jax.jit(fn, in_shardings=self.in_shardings, out_shardings=self.out_shardings)
+
+
+def rollout_program(policy: Policy, env, num_episodes: int, *, max_steps: int | None = None,
+                    backend: str = "auto", return_trajectories: bool = False,
+                    devices: Sequence[jax.Device] | str | None = None) -> RolloutProgram:
+    """The rollout of make_evaluate(...) with the same arguments (module docstring for the
+    device rules), as a RolloutProgram."""
+    devices = resolve_devices(devices)
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    max_steps = env.episode_length if max_steps is None else int(max_steps)
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if devices is None or len(devices) == 1:
+        physics = choose_backend(backend)
+        fn = _rollout_fn(policy, _with_backend(env, physics), num_episodes, max_steps,
+                         return_trajectories)
+        device = None if devices is None else devices[0]
+        prepare = ((lambda key: (key,)) if device is None
+                   else (lambda key: (jax.device_put(key, device),)))
+        return RolloutProgram(prepare, fn, None, None, num_episodes, 1, physics)
+    physics = sharded_backend(backend, len(devices))
+    env = _with_backend(env, physics)
+    mesh = Mesh(np.asarray(devices), (EPISODE_AXIS,))
+    padded = padded_episodes(num_episodes, mesh.size)
+    spec = PartitionSpec(EPISODE_AXIS)
+    sharding = NamedSharding(mesh, spec)
+    keys_fn = jax.jit(_episode_keys_fn(num_episodes, padded, max_steps), out_shardings=sharding)
+    # check_vma off: MJX's internals are not all annotated for shard_map's varying-axis checks;
+    # nothing here communicates across devices, so every output is per-device by construction.
+    local = jax.shard_map(_local_rollout_fn(policy, env, max_steps, return_trajectories),
+                          mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec,
+                          check_vma=False)
+    return RolloutProgram(keys_fn, local, sharding, sharding, padded, mesh.size, physics)
+
+
+def _make_sharded_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | None,
+                           backend: str, return_trajectories: bool,
+                           devices: Sequence[jax.Device] | str) -> Callable[[jax.Array],
+                                                                           EvalResult]:
+    """make_evaluate with `devices` given (module docstring)."""
+    devices = resolve_devices(devices)
+    if len(devices) == 1:
+        return _on_device(make_evaluate(policy, env, num_episodes, max_steps=max_steps,
+                                        backend=backend,
+                                        return_trajectories=return_trajectories), devices[0])
+    program = rollout_program(policy, env, num_episodes, max_steps=max_steps, backend=backend,
+                              return_trajectories=return_trajectories, devices=devices)
+    rollout = program.jit()
+    name = getattr(env, "name", "")
+    n = num_episodes
+
+    def evaluate_fn(key: jax.Array) -> EvalResult:
+        returns, lengths, traj = rollout(*program.prepare(key))
+        # The padding episodes (if any) are dropped here.
+        returns_np = np.asarray(returns, np.float64)[:n]
+        if traj is not None and program.padded != n:
+            traj = jax.tree.map(lambda x: x[:n], traj)
+        scores = _scores(name, returns_np)
+        stderr = float(np.std(scores, ddof=1) / np.sqrt(len(scores))) if len(scores) > 1 else 0.0
+        return EvalResult(returns_np, np.asarray(lengths)[:n], scores, float(np.mean(scores)),
+                          stderr, program.backend, traj)
+
+    return evaluate_fn
+
+
+def _on_device(evaluate_fn: Callable[[jax.Array], EvalResult], device: jax.Device
+               ) -> Callable[[jax.Array], EvalResult]:
+    """evaluate_fn run on `device` (the single-device path on a chosen device)."""
+
+    def run(key: jax.Array) -> EvalResult:
+        with jax.default_device(device):
+            return evaluate_fn(jax.device_put(key, device))
+
+    return run
+
+
+__all__ = ["BACKENDS", "EPISODE_AXIS", "EvalResult", "Policy", "Trajectories", "choose_backend",
+           "RolloutProgram", "evaluate", "make_evaluate", "padded_episodes", "resolve_devices",
+           "rollout_program", "sharded_backend"]
