@@ -5,7 +5,8 @@ finds dataset files or generates small Maze2D ones on demand.
     episodes = load_dataset("maze2d-umaze", num_steps=20_000)   # generated on first use
     path = run_datagen(get_config())    # what `dstacks datagen --config <file>` calls
 
-Locomotion behaviour-policy datasets are not generated here yet (issue 4, GPU part).
+Locomotion datasets (generator="locomotion", datagen/locomotion.py) are rollouts of behaviour
+policies stored in results/behaviour/<env>/ (trained on a GPU by datagen/behaviour.py).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from dstacks_jax.datagen.registry import (
     write_maze2d_atomic,
 )
 
-GENERATORS = ("maze2d",)
+GENERATORS = ("maze2d", "locomotion")
 
 
 def output_path(config: Any) -> str:
@@ -51,6 +52,12 @@ def run_datagen(config: Any, progress: Callable[[int, int], None] | None = None)
     generator = config.get("generator", "maze2d")
     if generator not in GENERATORS:
         raise ValueError(f"generator: expected one of {list(GENERATORS)}, got {generator!r}")
+    if generator == "locomotion":  # behaviour-policy rollouts (datagen/locomotion.py)
+        from dstacks_jax.datagen.locomotion import locomotion_output_path, write_locomotion
+
+        path = locomotion_output_path(config)
+        write_locomotion(config, path, progress=progress)
+        return path
     cfg = as_maze2d_config(config)
     path = output_path(config)
     write_maze2d_atomic(cfg, path, progress=progress)

@@ -1,0 +1,281 @@
+"""Locomotion datasets: brax SAC behaviour policies on our env (tiny, CPU), policy files, the
+pure-JAX rebuild, seeded rollouts, D4RL layout, registry, CLI dispatch, and the jax shim."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dstacks_jax.datagen import DatasetNotFoundError, load_dataset, run_datagen
+from dstacks_jax.datagen import policy_files as pf
+from dstacks_jax.datagen.behaviour import (
+    main as behaviour_main,
+    preset_config,
+    replay_segments,
+    select_medium_expert,
+)
+from dstacks_jax.datagen.compat import (
+    device_put_replicated,
+    device_put_sharded,
+    install_jax_device_put_shims,
+)
+from dstacks_jax.datagen.locomotion import generate_locomotion
+from dstacks_jax.datagen.locomotion_config import (
+    LOCOMOTION_KINDS,
+    LocomotionGenConfig,
+    locomotion_config_dict,
+)
+
+EXPERIMENTS = os.path.join(os.path.dirname(os.path.dirname(__file__)), "experiments", "datagen")
+
+
+# ------------------------------------------------------------------------------------ the shim
+def test_jax_shim_functions_and_install():
+    devices = jax.local_devices()[:1]
+    tree = {"a": jnp.arange(3.0), "b": (jnp.ones((2, 2)), 5)}
+    rep = device_put_replicated(tree, devices)
+    assert rep["a"].shape == (1, 3) and rep["b"][0].shape == (1, 2, 2) and rep["b"][1].shape == (1,)
+    np.testing.assert_array_equal(rep["a"][0], tree["a"])
+    assert rep["a"].devices() == set(devices)
+    sh = device_put_sharded([{"x": jnp.full((2,), 7.0)}], devices)
+    np.testing.assert_array_equal(sh["x"], [[7.0, 7.0]])
+    with pytest.raises(ValueError, match="shards.*one per device"):
+        device_put_sharded([tree, tree], devices)
+    with pytest.raises(ValueError, match="devices"):
+        device_put_replicated(tree, [])
+    had = {n: hasattr(jax, n) for n in ("device_put_replicated", "device_put_sharded")}
+    installed = install_jax_device_put_shims()
+    try:
+        assert sorted(installed) == sorted(n for n, h in had.items() if not h)
+        assert hasattr(jax, "device_put_replicated") and hasattr(jax, "device_put_sharded")
+        assert install_jax_device_put_shims() == []  # idempotent, never overwrites
+        # brax's own helper goes through the installed name.
+        from brax.training import pmap
+
+        out = pmap.bcast_local_devices(jnp.arange(2))
+        assert out.shape == (1, 2)
+    finally:
+        for name in installed:
+            delattr(jax, name)
+
+
+# --------------------------------------------------------------------------- selection rules
+def test_medium_expert_selection_and_replay_segments():
+    assert select_medium_expert([10.0, 40.0, 30.0, 90.0, 85.0], 1 / 3) == (1, 3)
+    assert select_medium_expert([5.0, 29.0, 30.0, 90.0], 1 / 3) == (2, 3)
+    assert select_medium_expert([50.0, 20.0], 1 / 3) == (0, 0)
+    with pytest.raises(ValueError, match="scores"):
+        select_medium_expert([], 1 / 3)
+    segs = replay_segments([0, 152, 272, 392], medium=2)
+    assert segs == [{"snapshot": 0, "env_steps_start": 0, "num_steps": 152},
+                    {"snapshot": 1, "env_steps_start": 152, "num_steps": 120}]
+    with pytest.raises(ValueError, match="min_replay_size"):
+        preset_config("hopper", "tiny", min_replay_size=10_000)
+    with pytest.raises(ValueError, match="preset"):
+        preset_config("hopper", "huge")
+
+
+# ------------------------------------------------------------------- rebuild == brax's policy
+def test_rebuilt_policy_matches_brax_inference():
+    from brax.training.acme import running_statistics, specs
+    from brax.training.agents.sac import networks as sac_networks
+
+    obs_dim, act_dim = 11, 3
+    net = sac_networks.make_sac_networks(obs_dim, act_dim, hidden_layer_sizes=(16, 8),
+                                         preprocess_observations_fn=running_statistics.normalize)
+    params = net.policy_network.init(jax.random.PRNGKey(3))
+    norm = running_statistics.init_state(specs.Array((obs_dim,), jnp.dtype("float32")))
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(4), 3)
+    norm = norm.replace(mean=jax.random.normal(k1, (obs_dim,)),
+                        std=jax.random.uniform(k2, (obs_dim,), minval=0.5, maxval=2.0))
+    ours = pf.from_brax_params(norm, params)
+    assert ours.hidden_sizes == (16, 8) and ours.act_dim == act_dim
+    make_policy = sac_networks.make_inference_fn(net)
+    obs = 3.0 * jax.random.normal(k3, (obs_dim,))
+    key = jax.random.PRNGKey(9)
+    for deterministic in (True, False):
+        theirs, _ = make_policy((norm, params), deterministic=deterministic)(obs, key)
+        mine = pf.policy_action(ours, obs, key, deterministic)
+        np.testing.assert_allclose(mine, theirs, atol=1e-5)
+    # Stochastic and deterministic actions differ (the std is not ~0 at initialisation).
+    assert not np.allclose(pf.policy_action(ours, obs, key, True),
+                           pf.policy_action(ours, obs, key, False), atol=1e-3)
+
+
+def test_policy_file_round_trip_and_errors(tmp_path):
+    rng = np.random.default_rng(0)
+    p = pf.PolicyParams(kernels=(rng.normal(size=(4, 5)).astype(np.float32),
+                                 rng.normal(size=(5, 6)).astype(np.float32)),
+                        biases=(np.zeros(5, np.float32), np.ones(6, np.float32)),
+                        obs_mean=np.zeros(4, np.float32), obs_std=np.ones(4, np.float32))
+    path = str(tmp_path / "p.msgpack")
+    pf.save_policy(path, p)
+    with open(path, "rb") as fh:
+        assert b"pickle" not in fh.read()
+    q = pf.load_policy(path)
+    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(q)):
+        np.testing.assert_array_equal(a, b)
+    bad = pf.to_state_dict(p)
+    bad["layers"]["1"]["kernel"] = np.zeros((7, 6), np.float32)
+    with pytest.raises(ValueError, match="layer 1"):
+        pf.from_state_dict(bad, "x")
+    with pytest.raises(FileNotFoundError, match="behaviour"):
+        pf.load_info(str(tmp_path))
+
+
+# ----------------------------------------------------------- end to end: train, save, rollout
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    """Tiny brax SAC run on our hopper (MuJoCo C physics), through the module's CLI."""
+    out = str(tmp_path_factory.mktemp("behaviour") / "hopper")
+    assert behaviour_main(["--env", "hopper", "--out", out, "--preset", "tiny"]) == 0
+    return out
+
+
+def test_training_writes_policy_directory(policy_dir):
+    from brax.training.acme import running_statistics
+    from brax.training.agents.sac import networks as sac_networks
+
+    from dstacks_jax.datagen.behaviour import _initial_policy
+
+    with open(os.path.join(policy_dir, pf.INFO_FILE)) as fh:
+        info = json.load(fh)
+    cfg = info["train_config"]
+    assert info["env_name"] == "hopper" and cfg["hidden_sizes"] == [8, 8]
+    steps = [s["env_steps"] for s in info["snapshots"]]
+    assert steps[0] == 0 and steps == sorted(steps) and steps[-1] >= cfg["num_timesteps"]
+    assert len(steps) == cfg["num_timesteps"] // cfg["snapshot_every"] + 1
+    med, exp = info["policies"]["medium"], info["policies"]["expert"]
+    scores = [s["eval_score"] for s in info["snapshots"]]
+    assert exp["training_eval_score"] == max(scores[1:])
+    assert med["snapshot"] == next(i for i in range(1, len(scores))
+                                   if scores[i] >= scores[exp["snapshot"]] / 3)
+    for entry in (med, exp):
+        assert np.isfinite(entry["scores"]["stochastic"]["mean"])
+        assert entry["sha256"] == pf.file_sha256(os.path.join(policy_dir, entry["file"]))
+    replay = pf.load_snapshots(os.path.join(policy_dir, pf.REPLAY_FILE))
+    assert len(replay) == med["snapshot"] == len(info["replay"]["segments"])
+    assert info["replay"]["total_steps"] == steps[med["snapshot"]]
+    # Snapshot 0 is brax's initial policy, re-derived from the seed: the first trained snapshot
+    # is within Adam's step bound of it (<= ~3.2 lr per update), another seed's init is not.
+    net = sac_networks.make_sac_networks(11, 3, hidden_layer_sizes=(8, 8),
+                                         preprocess_observations_fn=running_statistics.normalize)
+    init = replay[0]
+    other = _initial_policy(net, cfg["seed"] + 1, 11)
+    first = pf.load_policy(os.path.join(policy_dir, med["file"])) if med["snapshot"] == 1 \
+        else replay[1]
+    updates = (steps[1] - cfg["min_replay_size"]) // cfg["num_envs"] * cfg["grad_updates_per_step"]
+    bound = 3.2 * cfg["learning_rate"] * updates
+    gap = max(float(np.abs(a - b).max()) for a, b in zip(first.kernels, init.kernels))
+    assert 0.0 < gap <= bound
+    assert max(float(np.abs(a - b).max()) for a, b in zip(other.kernels, init.kernels)) > 10 * bound
+    np.testing.assert_array_equal(init.obs_std, np.ones(11))
+    assert not np.allclose(first.obs_std, 1.0)  # the learner's running statistics were stored
+
+
+def _cfg(policy_dir, kind, **kw):
+    base = dict(env_name="hopper", kind=kind, num_envs=3, chunk_steps=40, policy_dir=policy_dir,
+                max_episode_steps=40)
+    base.update(kw)
+    return LocomotionGenConfig(**base)
+
+
+def test_rollouts_seeded_and_d4rl_flags(policy_dir):
+    a = generate_locomotion(_cfg(policy_dir, "medium", num_steps=240))
+    b = generate_locomotion(_cfg(policy_dir, "medium", num_steps=240))
+    c = generate_locomotion(_cfg(policy_dir, "medium", num_steps=240, seed=1))
+    for field in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert not np.array_equal(a.observations, c.observations)
+    assert a.num_steps == 240 and a.obs_dim == 11 and a.act_dim == 3
+    assert np.all(np.abs(a.actions) < 1.0)
+    # D4RL flags: time limit -> timeout at exactly 40 steps (it wins over termination); a
+    # terminal episode is shorter; a stream's cut tail (80 rows per stream) is a timeout.
+    r = generate_locomotion(_cfg(policy_dir, "random", num_steps=240))
+    assert r.terminals.sum() > 0 and r.timeouts.sum() > 0
+    assert not np.any(r.terminals & r.timeouts)
+    ends = r.episode_starts + r.episode_lengths - 1
+    stream_end = (ends + 1) % 80 == 0
+    assert np.all(r.episode_lengths <= 40)
+    assert np.all(r.episode_lengths[r.terminals[ends]] < 40)
+    assert np.all((r.episode_lengths == 40) | stream_end | r.terminals[ends])
+    # A terminal is the env's health check failing: hopper's torso height/angle leave bounds.
+    from dstacks_jax.envs import make
+
+    env = make("hopper", physics="cpu")
+    i = int(np.flatnonzero(r.terminals)[0])
+    start = int(r.episode_starts[np.searchsorted(ends, i)])
+    s = env.reset(jax.random.PRNGKey(0))
+    s = env.reset_to(jnp.concatenate([jnp.zeros(1), jnp.asarray(r.observations[start, :5])]),
+                     jnp.asarray(r.observations[start, 5:]))
+    for t in range(start, i + 1):
+        s = env.step(s, jnp.asarray(r.actions[t]))
+        assert (float(s.done) > 0) == (t == i)
+    # medium-expert is medium followed by expert, each of half the size, same seed.
+    me = generate_locomotion(_cfg(policy_dir, "medium-expert", num_steps=480))
+    ex = generate_locomotion(_cfg(policy_dir, "expert", num_steps=240))
+    np.testing.assert_array_equal(me.observations, np.concatenate([a.observations,
+                                                                   ex.observations]))
+    np.testing.assert_array_equal(me.timeouts, np.concatenate([a.timeouts, ex.timeouts]))
+    # medium-replay: as many steps as the learner collected until medium.
+    with open(os.path.join(policy_dir, pf.INFO_FILE)) as fh:
+        info = json.load(fh)
+    mr = generate_locomotion(_cfg(policy_dir, "medium-replay"))
+    assert mr.num_steps == info["replay"]["total_steps"]
+    assert [s["num_steps"] for s in mr.metadata["behaviour_policy"]["segments"]] == \
+        [s["num_steps"] for s in info["replay"]["segments"]]
+
+
+def test_cli_dispatch_hdf5_layout_and_registry(policy_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("DSTACKS_DATA", str(tmp_path))
+    with pytest.raises(DatasetNotFoundError,
+                       match=r"dstacks datagen --config experiments/datagen/hopper\.py:medium`"):
+        load_dataset("hopper-medium")
+    config = locomotion_config_dict("hopper", "medium", num_steps=120, num_envs=2,
+                                    policy_dir=policy_dir)
+    seen = []
+    path = run_datagen(config, progress=lambda done, total: seen.append((done, total)))
+    assert path == str(tmp_path / "hopper-medium-120steps.hdf5")
+    assert seen[-1] == (120, 120)
+    with h5py.File(path, "r") as f:
+        assert f["observations"].shape == (120, 11) and f["actions"].shape == (120, 3)
+        for key in ("rewards", "terminals", "timeouts"):
+            assert f[key].shape == (120,)
+        assert f["terminals"].dtype == bool and f["timeouts"].dtype == bool
+    episodes = load_dataset("hopper-medium", num_steps=120)
+    meta = episodes.metadata
+    assert meta["generator_config"]["kind"] == "medium" and meta["seed"] == 0
+    assert np.isfinite(meta["behaviour_policy"]["normalized_score"])
+    assert meta["library_versions"]["brax"] != "absent"
+    again = generate_locomotion(config)
+    np.testing.assert_array_equal(again.observations, episodes.observations)
+
+
+def test_experiment_files_and_config_errors():
+    import importlib.util
+
+    for env in ("hopper", "walker2d", "halfcheetah"):
+        spec = importlib.util.spec_from_file_location(env, os.path.join(EXPERIMENTS, f"{env}.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        for kind in LOCOMOTION_KINDS:
+            cfg = module.get_config(kind)
+            assert cfg.generator == "locomotion"
+            assert LocomotionGenConfig.from_mapping(cfg).dataset_name == f"{env}-{kind}"
+        with pytest.raises(ValueError, match="kind"):
+            module.get_config("medium-random")
+    with pytest.raises(ValueError, match="physics"):
+        LocomotionGenConfig(physics="gpu")
+    with pytest.raises(ValueError, match="num_steps.*even"):
+        LocomotionGenConfig(kind="medium-expert", num_steps=3)
+    with pytest.raises(ValueError, match="bogus"):
+        LocomotionGenConfig.from_mapping({"bogus": 1})
+    with pytest.raises(FileNotFoundError, match="behaviour"):
+        generate_locomotion(LocomotionGenConfig(kind="expert", policy_dir="/nonexistent/x",
+                                                num_steps=10))
