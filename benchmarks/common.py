@@ -94,6 +94,8 @@ for _name, _help in [("obs_dim", "Observation dim."), ("act_dim", "Action dim.")
                      ("action_ffn", "Action transformer FFN width.")]:
     flags.DEFINE_integer(_name, None, _help)
 flags.DEFINE_string("unet_mults", None, "U-Net dim_mults, comma separated.")
+flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul"],
+                  "U-Net convolutions: lax convs, im2col GEMMs, or auto (GEMMs on GPU).")
 flags.DEFINE_bool("guidance", None, "Classifier-free guidance (2B-batch forward per step).")
 flags.DEFINE_float("guidance_weight", None, "Guidance weight w.")
 flags.DEFINE_float("temperature", None, "Sampling noise temperature.")
@@ -124,7 +126,7 @@ def str_list(text: str) -> list[str]:
 
 def resolved_options(names: Sequence[str]) -> dict[str, Any]:
     """{name: value} of the shared size options plus `names`, for the JSON record."""
-    shared = ["preset", "warmup", "matmul_precision"]
+    shared = ["preset", "warmup", "matmul_precision", "conv_impl"]
     sized = ["repeats", "matmul_size", "copy_mb", "obs_dim", "act_dim", "goal_dim", "unet_dim",
              "unet_mults", "unet_kernel", "horizon", "diffusion_steps", "guidance",
              "guidance_weight", "temperature", "context_history", "context_future",
@@ -174,7 +176,7 @@ def stack_config(method: str = "ddpm", dtype: str = "float32",
                                 **diffusion_variant(method, steps))
     unet = UnetConfig(dim=option("unet_dim"),
                       dim_mults=tuple(int_list(option("unet_mults"), "unet_mults")),
-                      kernel_size=option("unet_kernel"))
+                      kernel_size=option("unet_kernel"), conv_impl=FLAGS.conv_impl)
     other_dtype = dtype if all_modules_dtype else "float32"
 
     def transformer(prefix: str) -> ModuleConfig:
@@ -450,3 +452,19 @@ def write_json(path: str, script: str, options: dict[str, Any], payload: dict[st
     with open(path, "w") as f:
         f.write(text + "\n")
     return record
+
+
+# ---------------------------------------------------------------------------------------------
+# Stacks with random weights (benchmarks/evaluate.py)
+
+
+def synthetic_normalizers(cfg: StackConfig, num_episodes: int = 4, length: int = 50):
+    """Normalisers fitted on synthetic episodes of `cfg`'s dims (as the act benchmark of
+    benchmarks/sampler.py fits them): timings do not depend on their values."""
+    from dstacks_jax.data.normalizers import fit_data_normalizers
+    from dstacks_jax.testing import synthetic_episodes
+
+    episodes = synthetic_episodes(num_episodes=num_episodes, length=length, obs_dim=cfg.obs_dim,
+                                  act_dim=cfg.act_dim)
+    return fit_data_normalizers(episodes, "cdf", num_quantiles=64, reward_scale=10.0,
+                                returns_scale=400.0)

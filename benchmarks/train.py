@@ -142,29 +142,38 @@ def main(argv) -> None:
     ceilings = common.measure_ceilings(common.option("matmul_size"), common.option("copy_mb"),
                                        common.option("repeats"))
     print(f"device: {common.device_info()}  matmul precision: {precision}")
-    print(common.format_ceilings(ceilings))
+    print(common.format_ceilings(ceilings), flush=True)
     cfg = common.stack_config(dtype=common.option("train_dtype"), all_modules_dtype=True)
     dataset = make_dataset(cfg)
     stack = DecisionStack(cfg, dataset.normalizers)
     # The initial state does not depend on the batch size: initialise (and compile) once.
     state = init_train_state(stack, train_config(1, 1), key)
-    rows = [rows_for_batch(stack, dataset, batch, ceilings, state, key)
-            for batch in common.int_list(common.option("train_batch_sizes"), "train_batch_sizes")]
+    columns = ["batch", "steps_per_call", "fused_ms", "fused_steps_per_s", "observation_ms",
+               "reward_ms", "action_ms", "sequential_ms", "speedup", "floor_ms", "ratio_to_floor"]
+    rows = []
+    # At paper size every batch compiles four U-Net backward passes (fused + three separate):
+    # print and record each row as it finishes, so a time-limited run keeps what it measured.
+    for batch in common.int_list(common.option("train_batch_sizes"), "train_batch_sizes"):
+        rows.append(rows_for_batch(stack, dataset, batch, ceilings, state, key))
+        print(common.format_table(rows[-1:], columns), flush=True)
+        write_record(cfg, dataset, precision, ceilings, rows)
     print("\nTrain step (ms per step; sequential = the three module steps one after another)")
-    print(common.format_table(rows, ["batch", "steps_per_call", "fused_ms", "fused_steps_per_s",
-                                     "observation_ms", "reward_ms", "action_ms", "sequential_ms",
-                                     "speedup", "floor_ms", "ratio_to_floor"]))
+    print(common.format_table(rows, columns))
     timings = [r["fused_timing"] for r in rows] + [
         t for r in rows for t in r["separate_timing"].values()]
     recompiled = sum(1 for t in timings
                      if t["compiles_after_warmup"] or t["traces_after_warmup"])
     if recompiled:
         print(f"WARNING: {recompiled} measurement(s) recompiled after warm-up")
+    write_record(cfg, dataset, precision, ceilings, rows, recompiled)
+    print(f"\nwrote {FLAGS.out}")
+
+
+def write_record(cfg, dataset, precision, ceilings, rows, recompiled=None) -> None:
     common.write_json(FLAGS.out, "train", common.resolved_options(OPTIONS), {
         "matmul_precision": precision, "ceilings": ceilings,
         "stack_config": dataclasses.asdict(cfg), "dataset_windows": dataset.num_windows,
         "rows": rows, "recompiled_after_warmup": recompiled})
-    print(f"\nwrote {FLAGS.out}")
 
 
 if __name__ == "__main__":

@@ -154,6 +154,7 @@ def load_stack_from_modules(directories: dict[str, str], use_ema: bool = True
     fields = dict(observation=obs_cfg.observation, obs_horizon=obs_cfg.obs_horizon,
                   obs_history=obs_cfg.obs_history, goal_inpaint=obs_cfg.goal_inpaint,
                   progressive_goal_rate=obs_cfg.progressive_goal_rate,
+                  goal_hold_radius=obs_cfg.goal_hold_radius, goal_rest_dims=obs_cfg.goal_rest_dims,
                   use_reward="reward" in directories)
     if "reward" in directories:
         reward_cfg = loaded["reward"][0].config

@@ -18,6 +18,7 @@ OBSERVATION_KINDS = ("diffusion", "transformer")
 REWARD_KINDS = ("diffusion", "transformer", "mlp")
 ACTION_KINDS = ("diffusion", "transformer", "mlp")
 GOAL_KINDS = ("return", "dataset", "hindsight")
+CONV_IMPLS = ("auto", "xla", "matmul")
 
 
 class ConfigError(ValueError):
@@ -29,6 +30,9 @@ class UnetConfig:
     dim: int = 128
     dim_mults: tuple[int, ...] = (1, 4, 8)
     kernel_size: int = 5
+    # "xla": lax convolutions (cuDNN / Eigen); "matmul": im2col GEMMs (nets/conv.py); "auto":
+    # matmul on GPU, xla elsewhere. Same parameters either way.
+    conv_impl: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +64,9 @@ class TransformerConfig:
     num_decoder_layers: int = 3
     ffn_dim: int = 1024
     dropout: float = 0.1
+    # Action module only: each encoder token also carries o_{j+1} - o_j, the transition its action
+    # must explain (inverse dynamics in one token instead of across two by attention).
+    transition_tokens: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +112,7 @@ class StackConfig:
     goal_obs_dims: tuple[int, ...] = ()  # observation dims the goal vector lives in (Maze2D: (0, 1))
     goal_inpaint: bool = False  # inpaint the goal into the last plan positions (Maze2D)
     progressive_goal_rate: float = 0.0  # extra goal-inpainted positions per env step (0 = off)
+    goal_hold_radius: float = 0.0  # within it (env units) the whole plan is the goal (0 = off)
     goal_rest_dims: tuple[int, ...] = ()  # dims pinned to 0 (env units) where the goal is inpainted
 
     @property
@@ -200,6 +208,8 @@ def validate_stack(cfg: StackConfig) -> StackConfig:
     _check_choice("reward.kind", cfg.reward.kind, REWARD_KINDS)
     _check_choice("action.kind", cfg.action.kind, ACTION_KINDS)
     _check_choice("goal_kind", cfg.goal_kind, GOAL_KINDS)
+    for role in ("observation", "reward", "action"):
+        _check_choice(f"{role}.unet.conv_impl", getattr(cfg, role).unet.conv_impl, CONV_IMPLS)
     for name in ("obs_dim", "act_dim", "goal_dim", "obs_horizon", "replan_every"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"stack.{name} must be >= 1, got {getattr(cfg, name)}")
@@ -228,6 +238,9 @@ def validate_stack(cfg: StackConfig) -> StackConfig:
         raise ConfigError(f"goal_obs_dims={cfg.goal_obs_dims} out of range for obs_dim={cfg.obs_dim}")
     if cfg.goal_inpaint and cfg.goal_kind == "return":
         raise ConfigError("goal_inpaint needs a positional goal (goal_kind 'dataset' or 'hindsight')")
+    if cfg.goal_hold_radius < 0 or (cfg.goal_hold_radius > 0 and not cfg.goal_inpaint):
+        raise ConfigError(f"goal_hold_radius={cfg.goal_hold_radius} must be >= 0 and needs "
+                          f"goal_inpaint=True")
     if cfg.goal_rest_dims and not cfg.goal_inpaint:
         raise ConfigError("goal_rest_dims needs goal_inpaint=True")
     if any(not 0 <= d < cfg.obs_dim for d in cfg.goal_rest_dims):

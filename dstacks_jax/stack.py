@@ -92,7 +92,8 @@ class DecisionStack:
         if cfg.observation.diffusion.warm_start_steps > 0 and cfg.observation.kind == "diffusion":
             obs = self.normalizers.observations.normalize(observation)
             state = state.replace(observations=state.observations.at[0].set(obs))
-            plan = self._observation_plan(params, state, self._model_goal(goal), key, warm=False)
+            plan = self._observation_plan(params, state, self._model_goal(goal), key, warm=False,
+                                          hold=self._near_goal(observation, goal))
             state = state.replace(plan=plan)
         return state
 
@@ -102,14 +103,14 @@ class DecisionStack:
         cfg = self.config
         self._check_inputs(observation, goal)
         state = self._record_step(state, observation, previous_reward)
-        model_goal = self._model_goal(goal)
+        model_goal, hold = self._model_goal(goal), self._near_goal(observation, goal)
         if cfg.replan_every == 1:
-            state = self._replan(params, state, model_goal, key)
+            state = self._replan(params, state, model_goal, key, hold)
         else:
             # Under vmap this cond becomes a select that plans every step anyway: open loop saves
             # compute only for an unbatched planner (or one whose batch replans in lockstep).
             state = jax.lax.cond(state.plan_age >= cfg.replan_every,
-                                 lambda s: self._replan(params, s, model_goal, key),
+                                 lambda s: self._replan(params, s, model_goal, key, hold),
                                  lambda s: s, state)
         action = state.planned_actions[jnp.minimum(state.plan_age, cfg.replan_every - 1)]
         position = jnp.minimum(state.t, cfg.context_history)
@@ -173,7 +174,8 @@ class DecisionStack:
         return state.replace(observations=roll(state.observations).at[position].set(obs),
                              rewards=roll(rewards), actions=roll(state.actions))
 
-    def _observation_plan(self, params, state: PlannerState, goal, key, warm: bool) -> jax.Array:
+    def _observation_plan(self, params, state: PlannerState, goal, key, warm: bool,
+                          hold: jax.Array) -> jax.Array:
         """[H, obs_dim]: the observation module's plan; the first q + 1 entries are real."""
         cfg = self.config
         horizon, p = cfg.obs_horizon, jnp.minimum(state.t, cfg.context_history)
@@ -184,6 +186,7 @@ class DecisionStack:
         extra_mask = extra_values = None
         if cfg.goal_inpaint:
             count = 1 + jnp.floor(state.t * cfg.progressive_goal_rate).astype(jnp.int32)
+            count = jnp.where(hold, horizon, count)
             count = jnp.clip(count, 1, horizon - q - 1)
             extra_mask = goal_mask(cfg, count, cfg.goal_obs_dims + cfg.goal_rest_dims)[None]
             # At rest on the goal (e.g. Maze2D velocities 0, in env units, then normalised).
@@ -200,11 +203,22 @@ class DecisionStack:
                           obs_inpaint_values=extra_values, previous_plan=previous, shift=shift)
         return self.modules["observation"].sample(params["observation"], context, key)[0]
 
-    def _replan(self, params, state: PlannerState, goal, key) -> PlannerState:
+    def _near_goal(self, observation: jax.Array, goal: jax.Array) -> jax.Array:
+        """[] bool: the observation's goal dims lie within goal_hold_radius of the goal (both in
+        env units). Then every later plan position is inpainted to the goal: a plan that starts at
+        the goal and ends there is otherwise a detour (Maze2D data never rests at a goal)."""
+        cfg = self.config
+        if not (cfg.goal_inpaint and cfg.goal_hold_radius > 0):
+            return jnp.zeros((), bool)
+        here = jnp.asarray(observation, jnp.float32)[jnp.asarray(cfg.goal_obs_dims)]
+        target = jnp.asarray(goal, jnp.float32).reshape((cfg.goal_dim,))
+        return jnp.linalg.norm(here - target) < cfg.goal_hold_radius
+
+    def _replan(self, params, state: PlannerState, goal, key, hold) -> PlannerState:
         cfg = self.config
         obs_key, reward_key, action_key = jax.random.split(key, 3)
         warm = cfg.observation.diffusion.warm_start_steps > 0
-        plan = self._observation_plan(params, state, goal, obs_key, warm=warm)
+        plan = self._observation_plan(params, state, goal, obs_key, warm=warm, hold=hold)
         length, p = cfg.context_length, jnp.minimum(state.t, cfg.context_history)
         q = jnp.minimum(state.t, cfg.obs_history)
         index = jnp.arange(length)

@@ -349,3 +349,55 @@ def test_jit_and_vmap_over_leading_axis(unet_cond, encdec):
     assert out.shape == (2,) + dec.shape[:2] + (3,)
     for k in range(2):
         np.testing.assert_allclose(out[k], apply(params, encs[k], decs[k]), atol=1e-5)
+
+
+# ---------------------------------------------------------------- convolutions as GEMMs
+
+
+@pytest.mark.parametrize("kernel_size,strides,padding", [(5, 1, "SAME"), (1, 1, "SAME"),
+                                                         (3, 2, ((1, 1),)), (4, 1, "VALID")])
+def test_matmul_conv_equals_lax_conv(kernel_size, strides, padding):
+    import flax.linen as nn
+    from dstacks_jax.nets.conv import matmul_conv_general_dilated
+
+    x = _normal(3, (2, 12, 5))
+    reference = nn.Conv(7, (kernel_size,), strides=(strides,), padding=padding)
+    gemm = nn.Conv(7, (kernel_size,), strides=(strides,), padding=padding,
+                   conv_general_dilated=matmul_conv_general_dilated)
+    params = reference.init(jax.random.PRNGKey(0), x)
+    expected, actual = reference.apply(params, x), gemm.apply(params, x)
+    assert actual.shape == expected.shape
+    np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), atol=1e-5)
+
+
+def test_matmul_conv_transpose_equals_flax():
+    import flax.linen as nn
+    from dstacks_jax.nets.conv import MatmulConvTranspose
+
+    x = _normal(4, (2, 6, 5))
+    reference = nn.ConvTranspose(7, (4,), strides=(2,), padding=((2, 2),))
+    params = reference.init(jax.random.PRNGKey(0), x)
+    gemm_params = MatmulConvTranspose(7).init(jax.random.PRNGKey(0), x)
+    # Same parameter shapes and initial values: checkpoints are interchangeable.
+    chex_equal = jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), params, gemm_params)
+    assert all(jax.tree_util.tree_leaves(chex_equal))
+    expected = reference.apply(params, x)
+    actual = MatmulConvTranspose(7).apply(params, x)
+    assert actual.shape == expected.shape == (2, 12, 7)
+    np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), atol=1e-5)
+
+
+def test_unet_conv_impls_share_parameters_and_function():
+    model, params, x, t, cond = _unet_setup(cond_dim=2, horizon=16, mults=(1, 2, 4))
+    gemm = model.clone(conv_impl="matmul")
+    gemm_params = jax.jit(gemm.init)(jax.random.PRNGKey(0), x, t, cond)
+    same = jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and bool(jnp.all(a == b)),
+                                  params, gemm_params)
+    assert all(jax.tree_util.tree_leaves(same))
+    np.testing.assert_allclose(np.asarray(jax.jit(gemm.apply)(params, x, t, cond)),
+                               np.asarray(jax.jit(model.apply)(params, x, t, cond)), atol=2e-5)
+    loss = lambda m: jax.jit(jax.grad(lambda p: jnp.sum(m.apply(p, x, t, cond) ** 2)))(params)
+    for g, h in zip(jax.tree_util.tree_leaves(loss(gemm)), jax.tree_util.tree_leaves(loss(model))):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(h), rtol=1e-3, atol=1e-4)
+    with pytest.raises(ValueError, match="conv_impl"):
+        jax.jit(model.clone(conv_impl="fft").init)(jax.random.PRNGKey(0), x, t, cond)

@@ -199,3 +199,50 @@ def test_bad_inputs_have_clear_errors(key):
         DecisionStack(dataclasses.replace(cfg, action=tiny_module("lstm")), stack.normalizers)
     with pytest.raises(ConfigError, match="obs_horizon=4 is too short"):
         DecisionStack(dataclasses.replace(cfg, obs_horizon=4), stack.normalizers)
+
+
+def test_goal_hold_inpaints_the_whole_plan_near_the_goal(key):
+    cfg = tiny_stack_config("diffusion", "mlp", "mlp", goal_dim=2, goal_kind="hindsight",
+                            goal_obs_dims=(0, 1), goal_inpaint=True, goal_hold_radius=0.5,
+                            goal_rest_dims=(2,))
+    stack, _ = _build(cfg)
+    params = stack.init_params(key)
+    goal = jnp.asarray([0.3, -0.1])
+    model_goal = np.asarray(stack.normalizers.observations.select_dims((0, 1)).normalize(goal))
+    act = jax.jit(stack.act)
+    for observation, held in (([0.5, 0.1, 0.0], True), ([0.9, 0.1, 0.0], False)):
+        observation = jnp.asarray(observation)  # 0.28 / 0.63 from the goal in env units
+        state = stack.init_state(params, observation, goal, key)
+        _, state = act(params, state, observation, goal, key)
+        pinned = np.all(np.asarray(state.plan[:, :2]) == model_goal, axis=-1)
+        if held:  # every position after the current one is the goal
+            assert pinned[1:].all() and not pinned[0]
+        else:  # only the plan end (progressive rate 0: one position)
+            assert pinned[-1] and not pinned[1:-1].any()
+
+
+def test_goal_hold_radius_is_checked(key):
+    with pytest.raises(ConfigError, match="goal_hold_radius"):
+        _build(tiny_stack_config("diffusion", "mlp", "mlp", goal_dim=2, goal_kind="hindsight",
+                                 goal_obs_dims=(0, 1), goal_inpaint=False, goal_hold_radius=0.5))
+
+
+def test_action_transformer_transition_tokens(key):
+    from dstacks_jax.modules.action import _transformer_inputs
+
+    base = tiny_stack_config("diffusion", "mlp", "transformer")
+    module = dataclasses.replace(base.action, transformer=dataclasses.replace(
+        base.action.transformer, transition_tokens=True))
+    cfg = dataclasses.replace(base, action=module)
+    observations = jax.random.normal(key, (2, 6, 3))
+    rewards, goal = jnp.ones((2, 6)), jnp.full((2, 1), 0.5)
+    tokens = _transformer_inputs(cfg, observations, rewards, goal)
+    # [o_j, r_j, o_{j+1} - o_j, G], the last transition 0.
+    np.testing.assert_allclose(np.asarray(tokens[:, :-1, 4:7]),
+                               np.asarray(observations[:, 1:] - observations[:, :-1]), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(tokens[:, -1, 4:7]), 0.0)
+    stack, dataset = _build(cfg)
+    params = stack.init_params(key)
+    state = stack.init_state(params, jnp.zeros(3), jnp.ones(1), key)
+    action, _ = jax.jit(stack.act)(params, state, jnp.zeros(3), jnp.ones(1), key)
+    assert action.shape == (2,) and bool(jnp.all(jnp.isfinite(action)))

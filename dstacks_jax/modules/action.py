@@ -32,6 +32,23 @@ def _input_dim(cfg: StackConfig) -> int:
     return cfg.obs_dim + (1 if cfg.use_reward else 0)
 
 
+def _transformer_inputs(cfg: StackConfig, observations: jax.Array, rewards: jax.Array,
+                        goal: jax.Array) -> jax.Array:
+    """Encoder tokens [B, L, features]: [o_j, (o_{j+1} - o_j), (r_j), G]; the last step's
+    transition is 0 (its next observation is outside the window)."""
+    features = _inputs(cfg, observations, rewards)
+    if cfg.action.transformer.transition_tokens:
+        steps = jnp.diff(observations, axis=1)
+        steps = jnp.concatenate([steps, jnp.zeros_like(steps[:, :1])], axis=1)
+        features = jnp.concatenate([features, steps], axis=-1)
+    return encoder_tokens(features, goal)
+
+
+def _transformer_input_dim(cfg: StackConfig) -> int:
+    extra = cfg.obs_dim if cfg.action.transformer.transition_tokens else 0
+    return _input_dim(cfg) + extra + cfg.goal_dim
+
+
 def _actions_from(actions: jax.Array, position: jax.Array, count: int) -> jax.Array:
     """actions [B, L, A] -> [B, count, A] starting at `position` (traced)."""
     return jax.lax.dynamic_slice_in_dim(actions, position, count, axis=1)
@@ -46,19 +63,19 @@ def make_action_transformer(cfg: StackConfig) -> Module:
         dtype=dtype_from_name(cfg.action.compute_dtype))
 
     def init(key):
-        return net.init(key, jnp.zeros((1, length, _input_dim(cfg) + cfg.goal_dim)),
+        return net.init(key, jnp.zeros((1, length, _transformer_input_dim(cfg))),
                         jnp.zeros((1, length, cfg.act_dim)))
 
     def loss(params, window: Window, key):
         window = window.truncate(length)
-        tokens = encoder_tokens(_inputs(cfg, window.observations, window.rewards), window.goal)
+        tokens = _transformer_inputs(cfg, window.observations, window.rewards, window.goal)
         out = net.apply(params, tokens, shift_right(window.actions), deterministic=False,
                         rngs={"dropout": key})
         value = weighted_mse(out.astype(jnp.float32), window.actions, window.valid)
         return value, {"mse": value}
 
     def sample(params, context: Context, key):
-        tokens = encoder_tokens(_inputs(cfg, context.observations, context.rewards), context.goal)
+        tokens = _transformer_inputs(cfg, context.observations, context.rewards, context.goal)
 
         def predict(buffer, _):
             return net.apply(params, tokens, shift_right(buffer)).astype(buffer.dtype)

@@ -18,6 +18,7 @@ from dstacks_jax.generative import diffusion as gd
 from dstacks_jax.generative.schedules import make_schedule
 from dstacks_jax.modules.base import dtype_from_name, pad_length
 from dstacks_jax.nets import TemporalUnet
+from dstacks_jax.nets.conv import resolve_conv_impl
 
 
 class SequenceDiffusion(NamedTuple):
@@ -32,6 +33,7 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
     dcfg = cfg.diffusion
     net = TemporalUnet(out_dim=channels, dim=cfg.unet.dim, dim_mults=tuple(cfg.unet.dim_mults),
                        kernel_size=cfg.unet.kernel_size, cond_dim=goal_dim,
+                       conv_impl=resolve_conv_impl(cfg.unet.conv_impl),
                        dtype=dtype_from_name(cfg.compute_dtype))
     padded = pad_length(length, 2 ** (len(cfg.unet.dim_mults) - 1))
     schedule = make_schedule(dcfg.schedule, dcfg.num_steps)

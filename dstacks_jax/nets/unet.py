@@ -19,7 +19,17 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from dstacks_jax.nets.conv import CONV_IMPLS, MatmulConvTranspose, matmul_conv_general_dilated
 from dstacks_jax.nets.embeddings import mish, sinusoidal_embedding
+
+
+def conv1d(features: int, kernel_size: int, impl: str, dtype: Any, **kwargs) -> nn.Conv:
+    """nn.Conv over [B, H, C]; impl "matmul" computes it as one GEMM (nets/conv.py says why)."""
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"conv_impl: expected one of {CONV_IMPLS}, got {impl!r}")
+    custom = matmul_conv_general_dilated if impl == "matmul" else None
+    return nn.Conv(features, (kernel_size,), dtype=dtype, param_dtype=jnp.float32,
+                   conv_general_dilated=custom, **kwargs)
 
 
 class ConvBlock(nn.Module):
@@ -32,11 +42,12 @@ class ConvBlock(nn.Module):
     kernel_size: int = 5
     num_groups: int = 8
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        h = nn.Conv(self.features, (self.kernel_size,), padding="SAME", dtype=self.dtype,
-                    param_dtype=jnp.float32)(x)
+        h = conv1d(self.features, self.kernel_size, self.conv_impl, self.dtype,
+                   padding="SAME", name="Conv_0")(x)
         h = nn.GroupNorm(num_groups=self.num_groups, dtype=jnp.float32,
                          param_dtype=jnp.float32)(h.astype(jnp.float32))
         return mish(h).astype(self.dtype)
@@ -53,15 +64,17 @@ class ResidualBlock(nn.Module):
     kernel_size: int = 5
     num_groups: int = 8
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, emb: jax.Array) -> jax.Array:
-        block = lambda: ConvBlock(self.features, self.kernel_size, self.num_groups, self.dtype)
+        block = lambda: ConvBlock(self.features, self.kernel_size, self.num_groups, self.dtype,
+                                  self.conv_impl)
         h = block()(x)
         e = nn.Dense(self.features, dtype=self.dtype, param_dtype=jnp.float32)(mish(emb))
         h = block()(h + e[:, None, :])
         if x.shape[-1] != self.features:
-            x = nn.Conv(self.features, (1,), dtype=self.dtype, param_dtype=jnp.float32)(x)
+            x = conv1d(self.features, 1, self.conv_impl, self.dtype, name="Conv_0")(x)
         return h + x
 
 
@@ -72,6 +85,8 @@ class TemporalUnet(nn.Module):
     dim: base channels; level i has dim * dim_mults[i] channels.
     cond_dim: size of the condition vector (e.g. 1 for a scaled return); 0 = unconditional model.
     dtype: compute dtype of convs and dense layers; parameters, GroupNorm and the output are float32.
+    conv_impl: "xla" (lax convolutions: cuDNN / Eigen) or "matmul" (im2col GEMMs, nets/conv.py);
+        same parameters, same function up to float rounding.
     """
 
     out_dim: int
@@ -81,6 +96,7 @@ class TemporalUnet(nn.Module):
     cond_dim: int = 0
     num_groups: int = 8
     dtype: Any = jnp.float32
+    conv_impl: str = "xla"
 
     def _check_config(self) -> None:
         if len(self.dim_mults) == 0:
@@ -136,6 +152,12 @@ class TemporalUnet(nn.Module):
             c = c * use_cond.astype(c.dtype)[:, None]
         return jnp.concatenate([temb, c], axis=-1)
 
+    def _upsample(self, features: int, name: str) -> nn.Module:
+        if self.conv_impl == "matmul":
+            return MatmulConvTranspose(features, dtype=self.dtype, name=name)
+        return nn.ConvTranspose(features, (4,), strides=(2,), padding=((2, 2),), dtype=self.dtype,
+                                param_dtype=jnp.float32, name=name)
+
     @nn.compact
     def __call__(self, x: jax.Array, t: jax.Array, cond: jax.Array | None = None,
                  use_cond: jax.Array | None = None) -> jax.Array:
@@ -147,7 +169,8 @@ class TemporalUnet(nn.Module):
         use_cond = None if use_cond is None else jnp.asarray(use_cond)
         self._check_inputs(x, t, cond, use_cond)
         emb = self._embedding(t, cond, use_cond)
-        res = lambda n, name: ResidualBlock(n, self.kernel_size, self.num_groups, self.dtype, name=name)
+        res = lambda n, name: ResidualBlock(n, self.kernel_size, self.num_groups, self.dtype,
+                                            self.conv_impl, name=name)
         channels = [self.dim * m for m in self.dim_mults]
         n = len(channels)
 
@@ -158,8 +181,8 @@ class TemporalUnet(nn.Module):
             h = res(ch, f"down_{i}_res_1")(h, emb)
             skips.append(h)
             if i < n - 1:
-                h = nn.Conv(ch, (3,), strides=(2,), padding=((1, 1),), dtype=self.dtype,
-                            param_dtype=jnp.float32, name=f"down_{i}_downsample")(h)
+                h = conv1d(ch, 3, self.conv_impl, self.dtype, strides=(2,), padding=((1, 1),),
+                           name=f"down_{i}_downsample")(h)
 
         h = res(channels[-1], "mid_res_0")(h, emb)
         h = res(channels[-1], "mid_res_1")(h, emb)
@@ -171,10 +194,10 @@ class TemporalUnet(nn.Module):
             h = res(out_ch, f"up_{i}_res_1")(h, emb)
             if i > 0:
                 # Padding k - 1 - p = 2 per side is PyTorch's ConvTranspose1d(k=4, s=2, p=1): length 2L.
-                h = nn.ConvTranspose(out_ch, (4,), strides=(2,), padding=((2, 2),), dtype=self.dtype,
-                                     param_dtype=jnp.float32, name=f"up_{i}_upsample")(h)
+                h = self._upsample(out_ch, f"up_{i}_upsample")(h)
 
-        h = ConvBlock(self.dim, self.kernel_size, self.num_groups, self.dtype, name="final_block")(h)
+        h = ConvBlock(self.dim, self.kernel_size, self.num_groups, self.dtype, self.conv_impl,
+                      name="final_block")(h)
         final_conv = nn.Conv(self.out_dim, (1,), dtype=jnp.float32, param_dtype=jnp.float32,
                              name="final_conv")
         return final_conv(h.astype(jnp.float32))

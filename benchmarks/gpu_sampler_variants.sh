@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# One device-tool call (< 10 minutes): the observation sampler at paper size with the U-Net's
+# convolutions as cuDNN convs ("xla") vs im2col GEMMs ("matmul"), float32 (JAX default precision)
+# and bfloat16, plus the fused train step. JSON and logs land in $OUT.
+# Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_sampler_variants.sh
+# PRESET=tiny runs the same steps at CPU size (a smoke test of this script).
+set -u
+export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
+OUT=${OUT:-results/bench}
+PRESET=${PRESET:-paper}  # tiny: also FAST=ddpm,ddim5,warm3 FAST_ACT=ddpm,warm3
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"
+step() {  # step NAME TIMEOUT ARGS...: one benchmark invocation, its log kept in $OUT
+    local name=$1 limit=$2; shift 2
+    echo "=== $name"
+    timeout "$limit" python3 "$@" --preset="$PRESET" --out="$OUT/$name.json" \
+        > "$OUT/$name.log" 2>&1
+    echo "exit $?"; grep -v "^\s*$" "$OUT/$name.log" | grep -iv "warn\|warp" | tail -14
+}
+step sampler_xla_f32 100 -m benchmarks.sampler --conv_impl=xla --dtypes=float32 \
+    --batch_sizes=1,15 --samplers=ddpm --act_samplers= --repeats=3
+step sampler_matmul_f32 170 -m benchmarks.sampler --conv_impl=matmul --dtypes=float32 \
+    --batch_sizes=1,15,256 --samplers="${FAST:-ddpm,ddim20,warm20}" \
+    --act_samplers="${FAST_ACT:-ddpm,warm20}" --repeats=3
+step sampler_matmul_bf16 90 -m benchmarks.sampler --conv_impl=matmul --dtypes=bfloat16 \
+    --batch_sizes=1,15,256 --samplers=ddpm --act_samplers= --repeats=3
+step train_matmul 150 -m benchmarks.train --conv_impl=matmul --train_batch_sizes=32,256 \
+    --repeats=5

@@ -1,0 +1,103 @@
+"""1-D convolutions as one matrix multiply each (im2col), a drop-in for the U-Net's convolutions.
+
+Why: XLA lowers `lax.conv_general_dilated` to cuDNN on GPU and to Eigen on CPU. Both are slow
+for this network's shapes (long channels, short sequences, kernel 5): on the GPU the float32
+convolutions did not run on TF32 tensor cores (the sampler ran at ~22 TFLOP/s, the card's
+non-TF32 rate), and on XLA:CPU the backward convolutions are ~10x slower than the forward ones.
+A stack of shifted copies followed by one `dot` is a plain GEMM, which every backend runs at its
+matmul rate (TF32 / bf16 tensor cores on GPU) and which XLA fuses with the surrounding ops.
+
+Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
+so checkpoints move between `conv_impl="xla"` and `"matmul"` unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+CONV_IMPLS = ("xla", "matmul")
+
+
+def resolve_conv_impl(name: str) -> str:
+    """"auto" -> "matmul" on GPU (measured faster: results/bench/SUMMARY.md), "xla" elsewhere
+    (on XLA:CPU the matmul form measured slower)."""
+    if name == "auto":
+        return "matmul" if jax.default_backend() == "gpu" else "xla"
+    if name not in CONV_IMPLS:
+        raise ValueError(f"conv_impl: expected 'auto' or one of {CONV_IMPLS}, got {name!r}")
+    return name
+
+
+def _explicit_padding(padding: Any, kernel_size: int, stride: int, length: int) -> tuple[int, int]:
+    if isinstance(padding, str):
+        if padding == "VALID":
+            return 0, 0
+        if padding == "SAME":
+            out = -(-length // stride)
+            total = max((out - 1) * stride + kernel_size - length, 0)
+            return total // 2, total - total // 2
+        raise ValueError(f"matmul conv: padding {padding!r} not supported (SAME, VALID, pairs)")
+    (low, high), = padding
+    return int(low), int(high)
+
+
+def matmul_conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequence[int],
+                                padding: Any, lhs_dilation=None, rhs_dilation=None,
+                                dimension_numbers=None, feature_group_count: int = 1,
+                                precision=None, preferred_element_type=None) -> jax.Array:
+    """`lax.conv_general_dilated` for what flax's 1-D `nn.Conv` passes: lhs [B, L, C] (NWC),
+    rhs [K, C, F] (WIO), no dilation, no feature groups -> [B, L_out, F]."""
+    if lhs.ndim != 3 or rhs.ndim != 3:
+        raise ValueError(f"matmul conv is 1-D only: lhs {lhs.shape}, rhs {rhs.shape}")
+    dilated = any(d != 1 for d in (lhs_dilation or ())) or any(d != 1 for d in (rhs_dilation or ()))
+    if dilated or feature_group_count != 1:
+        raise ValueError("matmul conv: dilation and feature groups are not supported")
+    (stride,) = window_strides
+    kernel_size, channels, features = rhs.shape
+    low, high = _explicit_padding(padding, kernel_size, stride, lhs.shape[1])
+    padded = jnp.pad(lhs, ((0, 0), (low, high), (0, 0)))
+    out_length = (padded.shape[1] - kernel_size) // stride + 1
+    if kernel_size == 1 and stride == 1:
+        patches = padded
+    else:
+        span = stride * (out_length - 1) + 1
+        # [B, L_out, K * C]: tap k of output position i is padded[i * stride + k].
+        patches = jnp.concatenate(
+            [padded[:, k:k + span:stride] for k in range(kernel_size)], axis=-1)
+    return jnp.dot(patches, rhs.reshape(kernel_size * channels, features), precision=precision,
+                   preferred_element_type=preferred_element_type)
+
+
+class MatmulConvTranspose(nn.Module):
+    """Flax `nn.ConvTranspose(features, (4,), strides=(2,), padding=((2, 2),))` (length L -> 2L)
+    as two GEMMs, one per output parity (polyphase), with the same parameters.
+
+    For that configuration y[2i] = x[i-1] w[0] + x[i] w[2] and y[2i+1] = x[i] w[1] + x[i+1] w[3]
+    (x out of range = 0): the zero-interleaved input of the textbook form is never built.
+    """
+
+    features: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    kernel_init: Any = nn.initializers.lecun_normal()
+    bias_init: Any = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x: [B, L, C] -> [B, 2L, features]."""
+        batch, length, channels = x.shape
+        kernel = self.param("kernel", self.kernel_init, (4, channels, self.features),
+                            self.param_dtype)
+        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        padded = jnp.pad(x, ((0, 0), (1, 1), (0, 0)))  # padded[j] = x[j - 1]
+        even = jnp.concatenate([padded[:, :length], padded[:, 1:length + 1]], axis=-1)
+        odd = jnp.concatenate([padded[:, 1:length + 1], padded[:, 2:]], axis=-1)
+        even_w = jnp.concatenate([kernel[0], kernel[2]], axis=0)  # [2C, F]
+        odd_w = jnp.concatenate([kernel[1], kernel[3]], axis=0)
+        y = jnp.stack([even @ even_w, odd @ odd_w], axis=2)  # [B, L, 2, F]
+        return y.reshape(batch, 2 * length, self.features) + bias[None, None, :]
