@@ -3,14 +3,20 @@
     dstacks run --config experiments/quickstart.py
     dstacks run --config experiments/quickstart.py --config.train.steps=500   # shorter
 
-Sized to finish in about 10 minutes on a 2-core CPU (data generation, compilation, training,
-32 evaluation episodes; results/quickstart_cpu.json). Stack: a diffusion observation module
-(small temporal U-Net, x0-prediction, 20 DDPM steps) planning (x, y, vx, vy) over 128 steps with
-the goal inpainted at the plan end (progressive goal conditioning: more final positions are set
-to the goal as the episode goes on), an MLP reward module and an MLP inverse-dynamics action
-module. Closed loop: every env step replans, warm-started from the previous plan re-noised to 4
-of the 20 steps (the first plan is sampled in full). The paper's Maze2D stack uses transformer
-reward / action modules and a 180-step horizon; those are too slow for this budget on a CPU.
+Sized to finish in under 10 minutes on a 2-core CPU (data generation, compilation, training,
+32 evaluation episodes; results/quickstart_cpu.json). Stack, as the paper's Maze2D stack: a
+diffusion observation module (small temporal U-Net, x0-prediction, 20 DDPM steps) planning
+(x, y, vx, vy) over 128 steps with the goal inpainted at the plan end, and encoder-decoder
+transformer reward and action modules over 4 past + the current + 4 planned steps (the action
+transformer's tokens also carry o_{j+1} - o_j). Closed loop: every env step replans,
+warm-started from the previous plan re-noised to 4 of the 20 steps.
+
+Goal hold (ours, stack.goal_hold_radius): once the ball is within 0.5 of the goal (the sparse
+reward's radius), every future plan position is inpainted to the goal at rest (velocities 0,
+stack.goal_rest_dims). The data never rests at a goal (D4RL's controller picks a new one on
+arrival), so a plan from the goal to the goal is otherwise a detour (the paper's appendix); its
+progressive conditioning (more goal positions as time goes on) did not remove the detour here,
+goal hold did (results/quickstart_cpu.json). The paper's horizon is 180; 128 fits the budget.
 
 Every module and optimiser gets its own sub-config (copies), so an override such as
 --config.train.observation.learning_rate=3e-4 changes that module only.
@@ -33,18 +39,21 @@ def get_config() -> ml_collections.ConfigDict:
     diffusion = dict(num_steps=20, schedule="cosine", predict_epsilon=False, clip_denoised=True,
                      cond_dropout=0.25, use_guidance=False, guidance_weight=1.0, temperature=0.5,
                      sampler="ddpm", ddim_steps=10, warm_start_steps=4)
+    # No dropout: with a few thousand steps it only slows learning (action val MSE 0.176 with
+    # dropout 0.1 vs 0.093 without after 2,000 steps).
     transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=128,
-                       dropout=0.1)
+                       dropout=0.0, transition_tokens=True)
     mlp = dict(hidden_sizes=(128, 128), activation="relu")
     # dict(...) copies: ConfigDict would otherwise alias one shared dict across the modules.
     module = lambda kind: dict(kind=kind, unet=dict(unet), diffusion=dict(diffusion),
                                transformer=dict(transformer), mlp=dict(mlp),
                                compute_dtype="float32")
     config.stack = ml_collections.ConfigDict(dict(
-        observation=module("diffusion"), reward=module("mlp"), action=module("mlp"),
-        use_reward=True, obs_horizon=128, obs_history=0, context_history=1, context_future=1,
+        observation=module("diffusion"), reward=module("transformer"),
+        action=module("transformer"),
+        use_reward=True, obs_horizon=128, obs_history=0, context_history=4, context_future=4,
         replan_every=1, goal_kind="hindsight", goal_obs_dims=(0, 1), goal_inpaint=True,
-        progressive_goal_rate=0.1, goal_rest_dims=()))
+        progressive_goal_rate=0.1, goal_rest_dims=(2, 3), goal_hold_radius=0.5))
 
     # A short run: a high learning rate and an EMA over the last ~100 steps (decay 0.99 every
     # step); a slow EMA (0.995 every 10 steps) would still hold mostly untrained weights.
