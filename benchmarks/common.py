@@ -95,7 +95,7 @@ for _name, _help in [("obs_dim", "Observation dim."), ("act_dim", "Action dim.")
     flags.DEFINE_integer(_name, None, _help)
 flags.DEFINE_string("unet_mults", None, "U-Net dim_mults, comma separated.")
 flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul"],
-                  "U-Net convolutions: lax convs, im2col GEMMs, or auto (GEMMs on GPU).")
+                  "U-Net convolutions: lax convs, im2col GEMMs, or auto (see nets/conv.py).")
 flags.DEFINE_bool("guidance", None, "Classifier-free guidance (2B-batch forward per step).")
 flags.DEFINE_float("guidance_weight", None, "Guidance weight w.")
 flags.DEFINE_float("temperature", None, "Sampling noise temperature.")
@@ -344,11 +344,25 @@ def cost_analysis(jitted: Callable, *args, compile: bool = True) -> dict[str, fl
         if not costs or not costs.get("flops"):
             costs, source = None, "lowered"
     if costs is None:
-        costs = lowered.cost_analysis()
-        if isinstance(costs, (list, tuple)):
-            costs = costs[0]
+        costs = _first(lowered.cost_analysis())
+    if not costs:
+        # jax 0.11.2 on the GPU machine returned no cost analysis for the lowered program (H100,
+        # 2026-12-13): count the same program lowered for the CPU, whose HLO before optimisation
+        # has the same dots and convolutions.
+        costs = _first(jitted.trace(*args).lower(lowering_platforms=("cpu",)).cost_analysis())
+        source = "lowered for cpu"
+    if not costs:
+        # Also None there: no FLOP count, so floors fall back to the weight-read bound alone.
+        costs, source = {}, "unavailable"
     return {"flops": float(costs.get("flops", 0.0)),
             "bytes_accessed": float(costs.get("bytes accessed", 0.0)), "source": source}
+
+
+def _first(costs):
+    """cost_analysis() gives a dict, a list of dicts (one per program) or None."""
+    if isinstance(costs, (list, tuple)):
+        return costs[0] if costs else None
+    return costs
 
 
 def random_params(init: Callable[[jax.Array], Any], seed: int = 0) -> Any:

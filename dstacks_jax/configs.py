@@ -31,7 +31,7 @@ class UnetConfig:
     dim_mults: tuple[int, ...] = (1, 4, 8)
     kernel_size: int = 5
     # "xla": lax convolutions (cuDNN / Eigen); "matmul": im2col GEMMs (nets/conv.py); "auto":
-    # matmul on GPU, xla elsewhere. Same parameters either way.
+    # the measured-faster one per platform (xla until the GPU measurement). Same parameters.
     conv_impl: str = "auto"
 
 

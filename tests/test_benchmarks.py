@@ -136,3 +136,28 @@ def test_bad_options_have_clear_errors(parse_flags):
         common.write_json("", "x", {}, {})
     with pytest.raises(ValueError):
         common.write_json("/tmp/never_written.json", "x", {}, {"bad": float("nan")})
+
+
+def test_retention_rows_compare_samplers_on_the_same_seeds():
+    from benchmarks import retention
+    from dstacks_jax.envs import make
+    from dstacks_jax.stack import DecisionStack
+    from dstacks_jax.testing import tiny_dataset, tiny_stack_config
+
+    cfg = tiny_stack_config("diffusion", "mlp", "mlp", obs_dim=4, goal_dim=2,
+                            goal_kind="hindsight", goal_obs_dims=(0, 1), goal_inpaint=True,
+                            obs_history=0)
+    dataset = tiny_dataset(cfg)
+    stack = DecisionStack(cfg, dataset.normalizers)
+    params = stack.init_params(jax.random.PRNGKey(0))
+    steps = cfg.observation.diffusion.num_steps
+    rows = retention.retention_rows(stack, params, make("maze2d-umaze"), 2, 0,
+                                    ["ddpm", "ddim2", "ddpm"], 0.0, max_steps=6)
+    assert [r["denoiser_calls"] for r in rows] == [steps, 2, steps]
+    assert rows[0]["score_ratio"] == 1.0
+    # Same seeds and sampler: the repeated reference gives the same score.
+    assert rows[2]["score_mean"] == rows[0]["score_mean"]
+    for row in rows:
+        _positive_finite(row["eval_s"], "eval_s")
+        assert math.isfinite(row["score_mean"])
+    assert retention.with_sampler(stack, "warm3").config.observation.diffusion.warm_start_steps == 3

@@ -1,11 +1,12 @@
 """1-D convolutions as one matrix multiply each (im2col), a drop-in for the U-Net's convolutions.
 
-Why: XLA lowers `lax.conv_general_dilated` to cuDNN on GPU and to Eigen on CPU. Both are slow
-for this network's shapes (long channels, short sequences, kernel 5): on the GPU the float32
-convolutions did not run on TF32 tensor cores (the sampler ran at ~22 TFLOP/s, the card's
-non-TF32 rate), and on XLA:CPU the backward convolutions are ~10x slower than the forward ones.
-A stack of shifted copies followed by one `dot` is a plain GEMM, which every backend runs at its
-matmul rate (TF32 / bf16 tensor cores on GPU) and which XLA fuses with the surrounding ops.
+Why: XLA lowers `lax.conv_general_dilated` to cuDNN on GPU and to Eigen on CPU. The paper-size
+sampler ran at ~22 TFLOP/s effective on an H200 in float32 (883 ms for 200 guided steps at batch
+15: results/bench/SUMMARY.md), about the card's non-TF32 rate, which suggests its convolutions
+missed the TF32 tensor cores. A stack of shifted copies followed by one `dot` is a plain GEMM,
+which runs at the matmul rate. Not measured on a GPU yet (the device runs of 2026-12-13 did not
+get that far), so "auto" still means "xla"; on XLA:CPU the GEMM form measured slower (U-Net
+dim 16 train step 1.9 s vs 0.8 s under load).
 
 Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
 so checkpoints move between `conv_impl="xla"` and `"matmul"` unchanged.
@@ -23,10 +24,9 @@ CONV_IMPLS = ("xla", "matmul")
 
 
 def resolve_conv_impl(name: str) -> str:
-    """"auto" -> "matmul" on GPU (measured faster: results/bench/SUMMARY.md), "xla" elsewhere
-    (on XLA:CPU the matmul form measured slower)."""
+    """"auto" -> "xla" until the GEMM form is measured faster on a GPU (module docstring)."""
     if name == "auto":
-        return "matmul" if jax.default_backend() == "gpu" else "xla"
+        return "xla"
     if name not in CONV_IMPLS:
         raise ValueError(f"conv_impl: expected 'auto' or one of {CONV_IMPLS}, got {name!r}")
     return name
