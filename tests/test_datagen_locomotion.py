@@ -279,3 +279,29 @@ def test_experiment_files_and_config_errors():
     with pytest.raises(FileNotFoundError, match="behaviour"):
         generate_locomotion(LocomotionGenConfig(kind="expert", policy_dir="/nonexistent/x",
                                                 num_steps=10))
+
+
+def test_dataset_summary_counts_episodes_returns_and_flags(tmp_path):
+    import json
+
+    from dstacks_jax.data.episodes import Episodes
+    from dstacks_jax.data.hdf5 import write_d4rl_hdf5
+    from dstacks_jax.datagen import summary
+
+    # Two episodes: 3 steps ending in a terminal (return 6), 2 steps cut by the time limit (3).
+    rewards = np.asarray([1.0, 2.0, 3.0, 1.0, 2.0], np.float32)
+    terminals = np.asarray([0, 0, 1, 0, 0], bool)
+    timeouts = np.asarray([0, 0, 0, 0, 1], bool)
+    episodes = Episodes.from_flat(np.zeros((5, 11), np.float32), np.zeros((5, 3), np.float32),
+                                  rewards, terminals, timeouts, metadata={"env_name": "hopper"})
+    path = str(tmp_path / "hopper-test.hdf5")
+    write_d4rl_hdf5(path, episodes)
+    result = summary.summarize_dataset(path)
+    assert (result["steps"], result["episodes"], result["terminals"], result["timeouts"]) == (
+        5, 2, 1, 1)
+    assert result["episode_return"]["max"] == 6.0 and result["episode_return"]["min"] == 3.0
+    assert result["terminal_episode_fraction"] == 0.5
+    assert len(result["sha256"]) == 64
+    assert summary.main([path, "--out", str(tmp_path / "out")]) == 0
+    written = json.loads((tmp_path / "out" / "hopper-test.json").read_text())
+    assert written["episode_normalized_score"]["count"] == 2
