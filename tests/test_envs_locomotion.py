@@ -135,3 +135,13 @@ def test_brax_training_wrappers_accept_our_env():
     np.testing.assert_array_equal(np.asarray(state.done), [1.0, 1.0])  # truncated at 3
     np.testing.assert_array_equal(np.asarray(state.obs), first_obs)  # auto-reset
     assert env.observation_size == 11 and env.action_size == 3
+
+
+def test_step_keeps_metrics_that_wrappers_added():
+    from dstacks_jax.envs import make
+
+    env = make("hopper", physics="cpu")
+    state = env.reset(jax.random.PRNGKey(0))
+    state = state.replace(metrics={**state.metrics, "reward": jnp.zeros(())})
+    stepped = env.step(state, jnp.zeros(env.action_size))
+    assert "reward" in stepped.metrics and "x_velocity" in stepped.metrics

@@ -154,7 +154,10 @@ class Locomotion(MujocoEnv):
         healthy = self.is_healthy(ps.qpos, ps.qvel)
         survive = spec.healthy_reward * healthy.astype(jnp.float32)
         done = (~healthy).astype(jnp.float32) if spec.terminates else jnp.zeros((), jnp.float32)
+        # Merged into the incoming metrics: brax wrappers (EvalWrapper) add keys before a step
+        # and need them back for their scan carry.
         metrics = {"reward_forward": forward, "reward_ctrl": -ctrl_cost, "reward_survive": survive,
                    "x_position": ps.qpos[0], "x_velocity": x_velocity}
         return state.replace(pipeline_state=ps, obs=self._obs(ps),
-                             reward=forward + survive - ctrl_cost, done=done, metrics=metrics)
+                             reward=forward + survive - ctrl_cost, done=done,
+                             metrics={**state.metrics, **metrics})

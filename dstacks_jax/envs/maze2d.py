@@ -157,4 +157,5 @@ class Maze2D(MujocoEnv):
         reward = maze_reward(obs[:2], goal, self.reward_type)
         metrics = {"distance": self._distance(obs, goal)}
         return state.replace(pipeline_state=ps, obs=obs, reward=reward,
-                             done=jnp.zeros((), jnp.float32), metrics=metrics)
+                             done=jnp.zeros((), jnp.float32),
+                             metrics={**state.metrics, **metrics})
