@@ -42,3 +42,57 @@ def test_readme_embedding_example_runs(tmp_path):
     exec(compile(example, "README.md", "exec"), namespace)
     assert namespace["actions"].shape == (16, cfg.act_dim)
     assert int(namespace["state"].t[0]) == 10
+
+
+def _documented_dstacks_commands() -> list[str]:
+    """Every `dstacks ...` line of the READMEs' bash blocks (continuations joined, comments and
+    optional `[...]` parts dropped; loop bodies with shell variables skipped)."""
+    commands = []
+    for name in ("README.md", "experiments/README.md"):
+        with open(os.path.join(ROOT, name)) as f:
+            blocks = re.findall(r"```bash\n(.*?)```", f.read(), re.S)
+        for block in blocks:
+            for line in block.replace("\\\n", " ").splitlines():
+                line = re.sub(r"\[[^\]]*\]", "", line.split("#")[0]).strip()
+                if line.startswith("dstacks ") and "$" not in line:  # not shell-loop bodies
+                    commands.append(line)
+    return commands
+
+
+def _load_config(spec: str):
+    import importlib.util
+
+    path, _, argument = spec.partition(":")
+    module_spec = importlib.util.spec_from_file_location("documented_config",
+                                                         os.path.join(ROOT, path))
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.get_config(argument) if argument else module.get_config()
+
+
+def test_every_documented_command_has_a_valid_config():
+    """Each documented command's experiment file and argument build a config, its overrides name
+    real keys, and run / train / evaluate configs pass the experiment parser (the runs
+    themselves are the end-to-end tests' job)."""
+    from dstacks_jax.experiment import parse_experiment
+
+    commands = _documented_dstacks_commands()
+    assert len(commands) >= 40
+    for command in commands:
+        tokens = command.split()
+        subcommand = tokens[1]
+        assert subcommand in ("run", "train", "evaluate", "datagen"), command
+        (spec,) = [tokens[i + 1] for i, t in enumerate(tokens) if t == "--config"]
+        config = _load_config(spec)
+        for token in tokens:
+            if token.startswith("--config."):
+                key, value = token[len("--config."):].split("=", 1)
+                node = config
+                *parents, leaf = key.split(".")
+                for parent in parents:
+                    node = node[parent]
+                assert leaf in node, f"{command}: no config key {key}"
+        if subcommand != "datagen":
+            parse_experiment(config)
+        else:
+            assert config.generator in ("maze2d", "locomotion"), command
