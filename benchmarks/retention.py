@@ -14,7 +14,6 @@ x0-prediction U-Net trained with 20 steps).
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import os
 import time
 from typing import Any
@@ -24,7 +23,7 @@ from absl import app, flags
 
 from benchmarks import common
 from dstacks_jax.checkpoints import load_checkpoint, stack_params
-from dstacks_jax.experiment import make_experiment_env, parse_experiment
+from dstacks_jax.experiment import load_experiment_config, make_experiment_env, parse_experiment
 from dstacks_jax.stack import DecisionStack
 
 flags.DEFINE_string("run_workdir", None, "Work directory of a trained run (its checkpoints/).")
@@ -80,13 +79,6 @@ def retention_rows(stack: DecisionStack, params: Any, env, num_episodes: int, se
     return rows
 
 
-def _load_config(path: str):
-    spec = importlib.util.spec_from_file_location("experiment_config", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config()
-
-
 def main(argv) -> None:
     del argv
     if not FLAGS.out or not FLAGS.run_workdir:
@@ -94,7 +86,7 @@ def main(argv) -> None:
     stack, state, _, meta = load_checkpoint(os.path.join(FLAGS.run_workdir, "checkpoints"))
     if stack.config.observation.kind != "diffusion":
         raise app.UsageError("the checkpoint's observation module is not a diffusion model")
-    experiment, _ = parse_experiment(_load_config(FLAGS.run_config))
+    experiment, _ = parse_experiment(load_experiment_config(FLAGS.run_config))
     episodes = FLAGS.retention_episodes or experiment.eval.num_episodes
     rows = retention_rows(stack, stack_params(state, experiment.eval.use_ema),
                           make_experiment_env(experiment), episodes, experiment.eval.seed,

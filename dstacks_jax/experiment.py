@@ -8,9 +8,11 @@ An experiment file's `get_config()` returns a ConfigDict with
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import time
+import types
 from typing import Any, Callable
 
 import jax
@@ -28,6 +30,24 @@ from dstacks_jax.train import TrainState
 
 _DERIVED_STACK_FIELDS = ("obs_dim", "act_dim", "goal_dim")
 RESOLVED_CONFIG_FILE = "config.json"
+
+
+def load_experiment_module(path: str) -> types.ModuleType:
+    """The experiment file at `path` as a module (its get_config(arg) builds the ConfigDict)."""
+    name = "experiment_" + os.path.splitext(os.path.basename(path))[0].replace("-", "_")
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise FileNotFoundError(f"experiment file {path!r} cannot be loaded")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def load_experiment_config(spec: str) -> Any:
+    """The ConfigDict of "file.py" or "file.py:argument", as `--config` reads it."""
+    path, _, argument = spec.partition(":")
+    module = load_experiment_module(path)
+    return module.get_config(argument) if argument else module.get_config()
 
 
 def parse_experiment(config: Any) -> tuple[ExperimentConfig, dict]:

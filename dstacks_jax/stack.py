@@ -208,7 +208,7 @@ class DecisionStack:
         env units). Then every later plan position is inpainted to the goal: a plan that starts at
         the goal and ends there is otherwise a detour (Maze2D data never rests at a goal)."""
         cfg = self.config
-        if not (cfg.goal_inpaint and cfg.goal_hold_radius > 0):
+        if cfg.goal_hold_radius <= 0:  # validate_stack: a radius needs goal_inpaint
             return jnp.zeros((), bool)
         here = jnp.asarray(observation, jnp.float32)[jnp.asarray(cfg.goal_obs_dims)]
         target = jnp.asarray(goal, jnp.float32).reshape((cfg.goal_dim,))

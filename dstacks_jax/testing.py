@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import numpy as np
 
@@ -75,3 +78,15 @@ def tiny_dataset(cfg: StackConfig, episodes: Episodes | None = None,
     normalizers = fit_data_normalizers(episodes, normalizer, num_quantiles=64, reward_scale=2.0,
                                        returns_scale=10.0, goal_obs_dims=goal_dims)
     return make_windowed_dataset(episodes, cfg.window_length, normalizers=normalizers)
+
+
+def run_python_script(script: str, success_marker: str, timeout_s: int = 600) -> None:
+    """Runs `script` in a fresh Python process (it sets its own XLA_FLAGS, e.g. several
+    simulated devices, before importing jax; the caller's XLA_FLAGS are dropped) and asserts it
+    exited 0 and printed `success_marker`."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            env=env, timeout=timeout_s)
+    assert result.returncode == 0, result.stderr[-4000:]
+    assert success_marker in result.stdout, result.stdout[-4000:]

@@ -258,12 +258,10 @@ def test_cli_dispatch_hdf5_layout_and_registry(policy_dir, tmp_path, monkeypatch
 
 
 def test_experiment_files_and_config_errors():
-    import importlib.util
+    from dstacks_jax.experiment import load_experiment_module
 
     for env in ("hopper", "walker2d", "halfcheetah"):
-        spec = importlib.util.spec_from_file_location(env, os.path.join(EXPERIMENTS, f"{env}.py"))
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+        module = load_experiment_module(os.path.join(EXPERIMENTS, f"{env}.py"))
         for kind in LOCOMOTION_KINDS:
             cfg = module.get_config(kind)
             assert cfg.generator == "locomotion"

@@ -1,6 +1,5 @@
 """Maze2D scripted datasets (D4RL's controller, batched) and the dataset registry."""
 
-import importlib.util
 import os
 
 import h5py
@@ -208,10 +207,9 @@ def test_config_validation():
 
 
 def _experiment(name):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(EXPERIMENTS, name + ".py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from dstacks_jax.experiment import load_experiment_module
+
+    return load_experiment_module(os.path.join(EXPERIMENTS, name + ".py"))
 
 
 def test_experiment_configs_and_run_datagen(tmp_path):

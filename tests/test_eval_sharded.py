@@ -1,9 +1,6 @@
 """Evaluation sharded over several devices (simulated CPU devices in a subprocess) equals one
 device; padding of a non-divisible episode count; argument errors (issues 3 and 7)."""
 
-import os
-import subprocess
-import sys
 import textwrap
 
 import jax
@@ -13,6 +10,7 @@ import pytest
 
 from dstacks_jax.envs import Policy, make, make_evaluate
 from dstacks_jax.envs.evaluate import padded_episodes, resolve_devices, sharded_backend
+from dstacks_jax.testing import run_python_script
 
 SCRIPT = textwrap.dedent("""
     import os
@@ -82,12 +80,7 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_evaluation_equals_one_device():
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
-                            env=env, timeout=600)
-    assert result.returncode == 0, result.stderr[-4000:]
-    assert "SHARDED EVAL OK" in result.stdout
+    run_python_script(SCRIPT, "SHARDED EVAL OK")
 
 
 def _push_right() -> Policy:

@@ -21,7 +21,6 @@ What runs where (compile time dominates on the CPU):
 from __future__ import annotations
 
 import copy
-import importlib.util
 import pathlib
 import re
 
@@ -30,8 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dstacks_jax.experiment import (build_stack_config, occlude_for_env, parse_experiment,
-                                    prepare_datasets)
+from dstacks_jax.experiment import (build_stack_config, load_experiment_module, occlude_for_env,
+                                    parse_experiment, prepare_datasets)
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.testing import synthetic_episodes
 from dstacks_jax.train import init_train_state, make_train_step
@@ -43,10 +42,7 @@ ROLES = ("observation", "reward", "action")
 
 
 def load(name: str):
-    spec = importlib.util.spec_from_file_location(f"experiment_{name}", EXPERIMENTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment_module(str(EXPERIMENTS / f"{name}.py"))
 
 
 LOCOMOTION = [f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")

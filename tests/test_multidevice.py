@@ -1,9 +1,8 @@
 """Training over several devices (simulated CPU devices in a subprocess) equals one device."""
 
-import os
-import subprocess
-import sys
 import textwrap
+
+from dstacks_jax.testing import run_python_script
 
 SCRIPT = textwrap.dedent("""
     import os
@@ -45,9 +44,4 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_data_and_module_parallel_training_equal_one_device():
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
-                            env=env, timeout=600)
-    assert result.returncode == 0, result.stderr[-4000:]
-    assert "MULTIDEVICE OK" in result.stdout
+    run_python_script(SCRIPT, "MULTIDEVICE OK")

@@ -59,22 +59,11 @@ def _documented_dstacks_commands() -> list[str]:
     return commands
 
 
-def _load_config(spec: str):
-    import importlib.util
-
-    path, _, argument = spec.partition(":")
-    module_spec = importlib.util.spec_from_file_location("documented_config",
-                                                         os.path.join(ROOT, path))
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    return module.get_config(argument) if argument else module.get_config()
-
-
 def test_every_documented_command_has_a_valid_config():
     """Each documented command's experiment file and argument build a config, its overrides name
     real keys, and run / train / evaluate configs pass the experiment parser (the runs
     themselves are the end-to-end tests' job)."""
-    from dstacks_jax.experiment import parse_experiment
+    from dstacks_jax.experiment import load_experiment_config, parse_experiment
 
     commands = _documented_dstacks_commands()
     assert len(commands) >= 40
@@ -83,7 +72,7 @@ def test_every_documented_command_has_a_valid_config():
         subcommand = tokens[1]
         assert subcommand in ("run", "train", "evaluate", "datagen"), command
         (spec,) = [tokens[i + 1] for i, t in enumerate(tokens) if t == "--config"]
-        config = _load_config(spec)
+        config = load_experiment_config(os.path.join(ROOT, spec))
         for token in tokens:
             if token.startswith("--config."):
                 key, value = token[len("--config."):].split("=", 1)

@@ -104,6 +104,19 @@ def write_d4rl_hdf5(path: str | os.PathLike, episodes: Episodes,
         _write_attrs(f, _merged_metadata(episodes, metadata))
 
 
+def write_d4rl_hdf5_atomic(path: str | os.PathLike, episodes: Episodes) -> None:
+    """write_d4rl_hdf5 through a temporary file renamed into place, so a crash never leaves a
+    partial file for a later lookup to find."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    partial = f"{path}.partial-{os.getpid()}"
+    try:
+        write_d4rl_hdf5(partial, episodes)
+        os.replace(partial, path)
+    finally:
+        if os.path.exists(partial):
+            os.remove(partial)
+
+
 def _open(path: str | os.PathLike) -> h5py.File:
     if not os.path.exists(path):
         raise DatasetError(f"{path}: no such file")

@@ -83,15 +83,21 @@ class Maze2DGenConfig:
     def from_mapping(cls, cfg: Any) -> "Maze2DGenConfig":
         """A ConfigDict or dict -> config. Keys 'output' and 'generator' are ignored; any other
         unknown key raises ValueError naming it."""
-        values = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg)
-        for key in _NON_GENERATOR_KEYS:
-            values.pop(key, None)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown Maze2D generator config field(s) {unknown}; "
-                             f"known: {sorted(known)}")
-        return cls(**values)
+        return cls(**generator_fields(cls, cfg, "Maze2D"))
+
+
+def generator_fields(cls: type, cfg: Any, label: str) -> dict[str, Any]:
+    """The fields of generator config dataclass `cls` in a ConfigDict or mapping: 'output' /
+    'generator' dropped, any other key `cls` lacks a ValueError naming it."""
+    values = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg)
+    for key in _NON_GENERATOR_KEYS:
+        values.pop(key, None)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {label} generator config field(s) {unknown}; "
+                         f"known: {sorted(known)}")
+    return values
 
 
 def as_maze2d_config(config: Maze2DGenConfig | Mapping | Any) -> Maze2DGenConfig:

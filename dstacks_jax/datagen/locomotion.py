@@ -26,7 +26,6 @@ So a stream does not depend on num_envs or chunk_steps.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import importlib.metadata
 import math
@@ -39,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dstacks_jax.data.episodes import Episodes
-from dstacks_jax.data.hdf5 import write_d4rl_hdf5
+from dstacks_jax.data.hdf5 import write_d4rl_hdf5_atomic
 from dstacks_jax.datagen import policy_files as pf
 from dstacks_jax.datagen.locomotion_config import (
     LOCOMOTION_DEFAULT_STEPS,
@@ -332,14 +331,7 @@ def write_locomotion(config: LocomotionGenConfig | Mapping | Any, path: str,
     """Generates (generate_locomotion) and writes a D4RL-layout HDF5 file at `path`, via a
     temporary file so a crash leaves no partial file for a later lookup to find."""
     episodes = generate_locomotion(config, progress=progress)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    partial = f"{path}.partial-{os.getpid()}"
-    try:
-        write_d4rl_hdf5(partial, episodes)
-        os.replace(partial, path)
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
+    write_d4rl_hdf5_atomic(path, episodes)
     return episodes
 
 

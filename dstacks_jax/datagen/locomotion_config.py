@@ -6,7 +6,7 @@ import dataclasses
 import os
 from typing import Any, Mapping
 
-from dstacks_jax.datagen.config import _check_choice, _check_int
+from dstacks_jax.datagen.config import _check_choice, _check_int, generator_fields
 
 LOCOMOTION_ENV_NAMES = ("hopper", "walker2d", "halfcheetah")
 LOCOMOTION_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -15,7 +15,6 @@ PHYSICS_CHOICES = ("cpu", "mjx")
 # reached medium (recorded in behaviour.json), so it has no fixed default.
 LOCOMOTION_DEFAULT_STEPS = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000,
                             "medium-expert": 2_000_000}
-_NON_GENERATOR_KEYS = ("output", "generator")
 
 
 def repo_root() -> str:
@@ -92,15 +91,7 @@ class LocomotionGenConfig:
     def from_mapping(cls, cfg: Any) -> "LocomotionGenConfig":
         """A ConfigDict or dict -> config; 'output' / 'generator' ignored, other unknown keys
         raise ValueError naming them."""
-        values = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg)
-        for key in _NON_GENERATOR_KEYS:
-            values.pop(key, None)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown locomotion generator config field(s) {unknown}; "
-                             f"known: {sorted(known)}")
-        return cls(**values)
+        return cls(**generator_fields(cls, cfg, "locomotion"))
 
 
 def as_locomotion_config(config: LocomotionGenConfig | Mapping | Any) -> LocomotionGenConfig:

@@ -17,7 +17,7 @@ import os
 from typing import Callable
 
 from dstacks_jax.data.episodes import Episodes
-from dstacks_jax.data.hdf5 import load_episodes, write_d4rl_hdf5
+from dstacks_jax.data.hdf5 import load_episodes, write_d4rl_hdf5_atomic
 from dstacks_jax.datagen.config import MAZE2D_DEFAULT_STEPS, MAZE2D_ENV_NAMES, Maze2DGenConfig
 
 DATA_DIR_ENV = "DSTACKS_DATA"
@@ -136,12 +136,5 @@ def write_maze2d_atomic(cfg: Maze2DGenConfig, path: str,
     from dstacks_jax.datagen.maze2d import generate_maze2d  # imports JAX + MuJoCo envs
 
     episodes = generate_maze2d(cfg, progress=progress)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    partial = f"{path}.partial-{os.getpid()}"
-    try:
-        write_d4rl_hdf5(partial, episodes)
-        os.replace(partial, path)
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
+    write_d4rl_hdf5_atomic(path, episodes)
     return episodes

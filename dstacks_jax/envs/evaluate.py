@@ -105,43 +105,56 @@ def _with_backend(env, backend: str):
     return env
 
 
+def _scan_episodes(policy: Policy, env, reset_keys: jax.Array, init_keys: jax.Array,
+                   keys_at: Callable, xs: Any, keep_traj: bool,
+                   report: Callable[[jax.Array], None]):
+    """The rollout of M = len(reset_keys) episodes as one lax.scan over `xs` (one entry per
+    step); keys_at(x) -> (t, [M] policy keys of step t). Returns (returns [M], lengths [M],
+    Trajectories | None)."""
+    m = reset_keys.shape[0]
+    act = jax.vmap(policy.act)
+    env_step = jax.vmap(env.step)
+    states = jax.vmap(env.reset)(reset_keys)
+    goals = states.info["goal"]
+    pstate = jax.vmap(policy.init)(states.obs, goals, init_keys)
+
+    def body(carry, x):
+        states, pstate, done, ret, length, previous_reward = carry
+        t, keys = keys_at(x)
+        actions, pstate = act(pstate, states.obs, goals, keys, previous_reward)
+        nxt = env_step(states, actions)
+        alive = ~done
+        # where, not multiply: a diverged finished episode may hold NaNs.
+        reward = jnp.where(alive, nxt.reward, 0.0)
+        done_new = done | (nxt.done > 0)
+        out = (states.obs, actions, reward, done_new) if keep_traj else None
+        carry = (nxt, pstate, done_new, ret + reward, length + alive.astype(jnp.int32),
+                 nxt.reward)
+        report(t)
+        return carry, out
+
+    init = (states, pstate, jnp.zeros((m,), bool), jnp.zeros((m,), jnp.float32),
+            jnp.zeros((m,), jnp.int32), jnp.zeros((m,), jnp.float32))
+    (_, _, _, returns, lengths, _), out = jax.lax.scan(body, init, xs)
+    traj = None
+    if keep_traj:
+        obs, actions, rewards, dones = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
+        traj = Trajectories(obs, actions, rewards, dones, goals)
+    return returns, lengths, traj
+
+
 def _rollout_fn(policy: Policy, env, num_episodes: int, max_steps: int, keep_traj: bool,
                 progress: Callable[[int, int], None] | None = None):
     """Returns rollout(key) -> (returns [N], lengths [N], Trajectories | None)."""
     n = num_episodes
     report = _progress_reporter(progress, max_steps)
-    act = jax.vmap(policy.act)
-    env_step = jax.vmap(env.step)
 
     def rollout(key: jax.Array):
         k_reset, k_init, k_act = jax.random.split(key, 3)
-        states = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-        goals = states.info["goal"]
-        pstate = jax.vmap(policy.init)(states.obs, goals, jax.random.split(k_init, n))
-
-        def body(carry, t):
-            states, pstate, done, ret, length, previous_reward = carry
-            keys = jax.random.split(jax.random.fold_in(k_act, t), n)
-            actions, pstate = act(pstate, states.obs, goals, keys, previous_reward)
-            nxt = env_step(states, actions)
-            alive = ~done
-            # where, not multiply: a diverged finished episode may hold NaNs.
-            reward = jnp.where(alive, nxt.reward, 0.0)
-            done_new = done | (nxt.done > 0)
-            out = (states.obs, actions, reward, done_new) if keep_traj else None
-            carry = (nxt, pstate, done_new, ret + reward, length + alive.astype(jnp.int32),
-                     nxt.reward)
-            report(t)
-            return carry, out
-
-        init = (states, pstate, jnp.zeros((n,), bool), jnp.zeros((n,), jnp.float32),
-                jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.float32))
-        (_, _, _, returns, lengths, _), out = jax.lax.scan(body, init, jnp.arange(max_steps))
-        traj = None
-        if keep_traj:
-            obs, actions, rewards, dones = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
-            traj = Trajectories(obs, actions, rewards, dones, goals)
-        return returns, lengths, traj
+        keys_at = lambda t: (t, jax.random.split(jax.random.fold_in(k_act, t), n))
+        return _scan_episodes(policy, env, jax.random.split(k_reset, n),
+                              jax.random.split(k_init, n), keys_at, jnp.arange(max_steps),
+                              keep_traj, report)
 
     return rollout
 
@@ -172,6 +185,25 @@ def _scores(env_name: str, returns: np.ndarray) -> np.ndarray:
     return normalized_score(env_name, returns)
 
 
+def _checked_steps(env, num_episodes: int, max_steps: int | None) -> int:
+    """max_steps (default: the env's episode length), after checking both sizes are >= 1."""
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    max_steps = env.episode_length if max_steps is None else int(max_steps)
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    return max_steps
+
+
+def _result(env_name: str, returns, lengths, traj, backend: str) -> EvalResult:
+    """EvalResult of per-episode returns / lengths: normalised scores, mean, standard error."""
+    returns_np = np.asarray(returns, np.float64)
+    scores = _scores(env_name, returns_np)
+    stderr = float(np.std(scores, ddof=1) / np.sqrt(len(scores))) if len(scores) > 1 else 0.0
+    return EvalResult(returns_np, np.asarray(lengths), scores, float(np.mean(scores)), stderr,
+                      backend, traj)
+
+
 def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | None = None,
                   backend: str = "auto", return_trajectories: bool = False,
                   devices: Sequence[jax.Device] | str | None = None,
@@ -189,11 +221,7 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
         return _make_sharded_evaluate(policy, env, num_episodes, max_steps=max_steps,
                                       backend=backend, return_trajectories=return_trajectories,
                                       devices=devices)
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    max_steps = env.episode_length if max_steps is None else int(max_steps)
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    max_steps = _checked_steps(env, num_episodes, max_steps)
     physics = choose_backend(backend)
     env = _with_backend(env, physics)
     rollout = jax.jit(_rollout_fn(policy, env, num_episodes, max_steps, return_trajectories,
@@ -202,11 +230,7 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
 
     def evaluate_fn(key: jax.Array) -> EvalResult:
         returns, lengths, traj = rollout(key)
-        returns_np = np.asarray(returns, np.float64)
-        scores = _scores(name, returns_np)
-        stderr = float(np.std(scores, ddof=1) / np.sqrt(len(scores))) if len(scores) > 1 else 0.0
-        return EvalResult(returns_np, np.asarray(lengths), scores, float(np.mean(scores)),
-                          stderr, physics, traj)
+        return _result(name, returns, lengths, traj, physics)
 
     return evaluate_fn
 
@@ -292,37 +316,13 @@ def _episode_keys_fn(num_episodes: int, padded: int, max_steps: int):
 
 def _local_rollout_fn(policy: Policy, env, max_steps: int, keep_traj: bool):
     """rollout(reset_keys [M], init_keys [M], step_keys [M, T]) -> (returns [M], lengths [M],
-    Trajectories | None): the single-device scan of `_rollout_fn` on one device's M episodes,
-    its keys given instead of drawn."""
-    act = jax.vmap(policy.act)
-    env_step = jax.vmap(env.step)
+    Trajectories | None): the single-device scan on one device's M episodes, its keys given
+    instead of drawn."""
 
     def rollout(reset_keys: jax.Array, init_keys: jax.Array, step_keys: jax.Array):
-        m = reset_keys.shape[0]
-        states = jax.vmap(env.reset)(reset_keys)
-        goals = states.info["goal"]
-        pstate = jax.vmap(policy.init)(states.obs, goals, init_keys)
-
-        def body(carry, keys):
-            states, pstate, done, ret, length, previous_reward = carry
-            actions, pstate = act(pstate, states.obs, goals, keys, previous_reward)
-            nxt = env_step(states, actions)
-            alive = ~done
-            reward = jnp.where(alive, nxt.reward, 0.0)
-            done_new = done | (nxt.done > 0)
-            out = (states.obs, actions, reward, done_new) if keep_traj else None
-            return (nxt, pstate, done_new, ret + reward, length + alive.astype(jnp.int32),
-                    nxt.reward), out
-
-        init = (states, pstate, jnp.zeros((m,), bool), jnp.zeros((m,), jnp.float32),
-                jnp.zeros((m,), jnp.int32), jnp.zeros((m,), jnp.float32))
-        (_, _, _, returns, lengths, _), out = jax.lax.scan(body, init,
-                                                           jnp.swapaxes(step_keys, 0, 1))
-        traj = None
-        if keep_traj:
-            obs, actions, rewards, dones = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
-            traj = Trajectories(obs, actions, rewards, dones, goals)
-        return returns, lengths, traj
+        xs = (jnp.arange(max_steps), jnp.swapaxes(step_keys, 0, 1))
+        return _scan_episodes(policy, env, reset_keys, init_keys, lambda x: x, xs, keep_traj,
+                              lambda t: None)
 
     return rollout
 
@@ -361,11 +361,7 @@ def rollout_program(policy: Policy, env, num_episodes: int, *, max_steps: int | 
     """The rollout of make_evaluate(...) with the same arguments (module docstring for the
     device rules), as a RolloutProgram."""
     devices = resolve_devices(devices)
-    if num_episodes < 1:
-        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    max_steps = env.episode_length if max_steps is None else int(max_steps)
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    max_steps = _checked_steps(env, num_episodes, max_steps)
     if devices is None or len(devices) == 1:
         physics = choose_backend(backend)
         fn = _rollout_fn(policy, _with_backend(env, physics), num_episodes, max_steps,
@@ -408,13 +404,10 @@ def _make_sharded_evaluate(policy: Policy, env, num_episodes: int, *, max_steps:
     def evaluate_fn(key: jax.Array) -> EvalResult:
         returns, lengths, traj = rollout(*program.prepare(key))
         # The padding episodes (if any) are dropped here.
-        returns_np = np.asarray(returns, np.float64)[:n]
         if traj is not None and program.padded != n:
             traj = jax.tree.map(lambda x: x[:n], traj)
-        scores = _scores(name, returns_np)
-        stderr = float(np.std(scores, ddof=1) / np.sqrt(len(scores))) if len(scores) > 1 else 0.0
-        return EvalResult(returns_np, np.asarray(lengths)[:n], scores, float(np.mean(scores)),
-                          stderr, program.backend, traj)
+        return _result(name, np.asarray(returns)[:n], np.asarray(lengths)[:n], traj,
+                       program.backend)
 
     return evaluate_fn
 
