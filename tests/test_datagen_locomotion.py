@@ -70,6 +70,12 @@ def test_medium_expert_selection_and_replay_segments():
     assert select_medium_expert([10.0, 40.0, 30.0, 90.0, 85.0], 1 / 3) == (1, 3)
     assert select_medium_expert([5.0, 29.0, 30.0, 90.0], 1 / 3) == (2, 3)
     assert select_medium_expert([50.0, 20.0], 1 / 3) == (0, 0)
+    # A standing policy (a third of the score, no forward progress) is not medium.
+    assert select_medium_expert([32.0, 15.0, 35.0, 60.0, 80.0], 1 / 3,
+                                forward=[0.0, 10.0, 600.0, 900.0, 1500.0]) == (2, 4)
+    assert select_medium_expert([-9.0, -3.0], 1 / 3, forward=[-5.0, -2.0]) == (1, 1)
+    with pytest.raises(ValueError, match="forward"):
+        select_medium_expert([1.0, 2.0], 1 / 3, forward=[1.0])
     with pytest.raises(ValueError, match="scores"):
         select_medium_expert([], 1 / 3)
     segs = replay_segments([0, 152, 272, 392], medium=2)
@@ -154,8 +160,12 @@ def test_training_writes_policy_directory(policy_dir):
     med, exp = info["policies"]["medium"], info["policies"]["expert"]
     scores = [s["eval_score"] for s in info["snapshots"]]
     assert exp["training_eval_score"] == max(scores[1:])
-    assert med["snapshot"] == next(i for i in range(1, len(scores))
-                                   if scores[i] >= scores[exp["snapshot"]] / 3)
+    fwd = [s["eval_forward_reward"] for s in info["snapshots"]]
+    assert all(np.isfinite(fwd))
+    e = exp["snapshot"]
+    assert med["snapshot"] == next(
+        i for i in range(1, len(scores))
+        if scores[i] >= min(scores[e] / 3, scores[e]) and fwd[i] >= min(fwd[e] / 3, fwd[e]))
     for entry in (med, exp):
         assert np.isfinite(entry["scores"]["stochastic"]["mean"])
         assert entry["sha256"] == pf.file_sha256(os.path.join(policy_dir, entry["file"]))

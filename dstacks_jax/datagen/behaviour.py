@@ -161,22 +161,44 @@ def preset_config(env_name: str, preset: str = "paper", **overrides: Any) -> Beh
 @dataclasses.dataclass(frozen=True)
 class Snapshot:
     """One policy taken during training: env_steps collected before it, its params (numpy),
-    the training evaluation's mean return and normalised score."""
+    the training evaluation's mean return, normalised score and forward reward."""
 
     env_steps: int
     params: pf.PolicyParams
     eval_return: float
     eval_score: float
+    eval_forward: float  # mean episode forward reward (the env's reward_forward metric)
 
 
-def select_medium_expert(scores: list[float], fraction: float) -> tuple[int, int]:
-    """(medium index, expert index): expert = argmax (first of ties), medium = the first index
-    whose score >= fraction * expert score."""
+def select_medium_expert(scores: list[float], fraction: float,
+                         forward: list[float] | None = None) -> tuple[int, int]:
+    """(medium index, expert index): expert = argmax of scores (first of ties), medium = the
+    first index whose score >= fraction * the expert's score and, when `forward` (each
+    snapshot's episode forward reward) is given, whose forward reward >= fraction * the
+    expert's too.
+
+    Why the forward condition: hopper and walker2d pay 1 per step for staying healthy, so a
+    policy that just stands scores ~1000 (hopper: 31.8 normalised), a third of the expert's,
+    without moving. Such a medium policy makes medium-replay the data of the first minutes of
+    training only (measured: 58k steps). Requiring a third of the expert's forward progress
+    picks a policy that locomotes, as D4RL's medium policies do."""
     if not scores:
         raise ValueError("scores: no snapshots to choose from")
+    if forward is not None and len(forward) != len(scores):
+        raise ValueError(f"forward: expected {len(scores)} values (one per score), got "
+                         f"{len(forward)}")
     expert = int(np.argmax(scores))
-    target = fraction * scores[expert]
-    medium = next(i for i, s in enumerate(scores) if s >= target)
+
+    def at_least_fraction(values: list[float], i: int) -> bool:
+        # min(): with a negative expert value the fraction would exceed it; the expert always
+        # qualifies, so a medium always exists.
+        return values[i] >= min(fraction * values[expert], values[expert])
+
+    def qualifies(i: int) -> bool:
+        return at_least_fraction(scores, i) and (forward is None
+                                                 or at_least_fraction(forward, i))
+
+    medium = next(i for i in range(len(scores)) if qualifies(i))
     return medium, expert
 
 
@@ -266,6 +288,7 @@ def _run_sac(cfg: BehaviourTrainConfig, log: Log, t0: float) -> tuple[list[Snaps
 
     def progress_fn(step: int, metrics: dict) -> None:
         ret = float(metrics.get("eval/episode_reward", float("nan")))
+        forward = float(metrics.get("eval/episode_reward_forward", float("nan")))
         if step == 0:
             params = _initial_policy(network, cfg.seed, env.observation_size)
         else:
@@ -273,9 +296,10 @@ def _run_sac(cfg: BehaviourTrainConfig, log: Log, t0: float) -> tuple[list[Snaps
             params = pf.from_brax_params(normalizer, policy)
             shutil.rmtree(os.path.join(ckpt_dir, f"{step:012d}"), ignore_errors=True)
         score = float(normalized_score(cfg.env_name, ret))
-        snapshots.append(Snapshot(int(step), params, ret, score))
+        snapshots.append(Snapshot(int(step), params, ret, score, forward))
         elapsed = time.time() - t0
-        log(f"step {step:>9,d}  return {ret:9.1f}  score {score:6.1f}  elapsed {elapsed:6.0f}s")
+        log(f"step {step:>9,d}  return {ret:9.1f}  forward {forward:9.1f}  score {score:6.1f}  "
+            f"elapsed {elapsed:6.0f}s")
         if elapsed > cfg.max_seconds:
             raise _TimeBudgetReached
 
@@ -318,7 +342,11 @@ def _write_policy_dir(cfg: BehaviourTrainConfig, snapshots: list[Snapshot], out_
     # Snapshot 0 (the untrained policy) is never the expert; it can be medium only if every
     # trained snapshot is worse than it, which the selection below cannot produce.
     scores = [s.eval_score for s in snapshots]
-    medium, expert = select_medium_expert(scores[1:], cfg.medium_fraction)
+    forward = [s.eval_forward for s in snapshots]
+    if not all(np.isfinite(forward)):
+        raise RuntimeError("training evaluations reported no eval/episode_reward_forward: the "
+                           "medium rule needs the env's reward_forward metric")
+    medium, expert = select_medium_expert(scores[1:], cfg.medium_fraction, forward[1:])
     medium, expert = medium + 1, expert + 1
     os.makedirs(out_dir, exist_ok=True)
     chosen = {"expert": expert, "medium": medium}
@@ -356,9 +384,11 @@ def _write_policy_dir(cfg: BehaviourTrainConfig, snapshots: list[Snapshot], out_
                                  f"{cfg.num_eval_envs} episodes; final scores: "
                                  "dstacks_jax.datagen.locomotion.score_policy, MuJoCo C physics",
         "medium_rule": f"expert = highest-scoring trained snapshot; medium = first snapshot with "
-                       f"score >= {cfg.medium_fraction:.4f} x expert's",
+                       f"score >= {cfg.medium_fraction:.4f} x expert's and forward reward >= "
+                       f"{cfg.medium_fraction:.4f} x expert's",
         "snapshots": [{"index": i, "env_steps": s.env_steps, "eval_return": s.eval_return,
-                       "eval_score": s.eval_score} for i, s in enumerate(snapshots)],
+                       "eval_forward_reward": s.eval_forward, "eval_score": s.eval_score}
+                      for i, s in enumerate(snapshots)],
         "policies": policies,
         "replay": {"file": pf.REPLAY_FILE, "sha256": pf.file_sha256(replay_path),
                    "segments": segments,
