@@ -54,6 +54,10 @@ class DiffusionConfig:
     sampler: str = "ddpm"  # ddpm | ddim
     ddim_steps: int = 20
     warm_start_steps: int = 0  # > 0: replan from the previous plan re-noised to this many steps
+    # Observation plans only: position i of the plan weighs loss_discount**i in the loss (1 = all
+    # equal). The action module reads only the first few planned steps, so those must be the
+    # most consistent with the real current observation.
+    loss_discount: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,6 +137,12 @@ class OptimizerConfig:
     ema_decay: float = 0.995
     ema_every: int = 10
     ema_start: int = 1000
+    # Learning-rate schedule (the release uses a constant rate: both 0). warmup_steps: linear
+    # ramp from 0; cosine_decay_steps: then a cosine decay to final_lr_fraction x the rate over
+    # that many steps (constant afterwards).
+    warmup_steps: int = 0
+    cosine_decay_steps: int = 0
+    final_lr_fraction: float = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,6 +261,9 @@ def validate_stack(cfg: StackConfig) -> StackConfig:
         module = getattr(cfg, name)
         _check_choice(f"{name}.compute_dtype", module.compute_dtype, ("float32", "bfloat16"))
         _check_choice(f"{name}.diffusion.sampler", module.diffusion.sampler, ("ddpm", "ddim"))
+        if not 0.0 < module.diffusion.loss_discount <= 1.0:
+            raise ConfigError(f"{name}.diffusion.loss_discount={module.diffusion.loss_discount} "
+                              f"must be in (0, 1]")
         if module.diffusion.warm_start_steps > module.diffusion.num_steps:
             raise ConfigError(
                 f"{name}.diffusion.warm_start_steps={module.diffusion.warm_start_steps} exceeds "
@@ -273,6 +286,12 @@ def validate_train(cfg: TrainConfig) -> TrainConfig:
             raise ConfigError(f"train.{name}.learning_rate must be > 0, got {opt.learning_rate}")
         if not 0.0 <= opt.ema_decay < 1.0:
             raise ConfigError(f"train.{name}.ema_decay must be in [0, 1), got {opt.ema_decay}")
+        for field in ("warmup_steps", "cosine_decay_steps"):
+            if getattr(opt, field) < 0:
+                raise ConfigError(f"train.{name}.{field} must be >= 0, got {getattr(opt, field)}")
+        if not 0.0 <= opt.final_lr_fraction <= 1.0:
+            raise ConfigError(f"train.{name}.final_lr_fraction must be in [0, 1], got "
+                              f"{opt.final_lr_fraction}")
     return cfg
 
 

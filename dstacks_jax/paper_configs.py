@@ -148,7 +148,7 @@ def diffusion(*, use_guidance: bool, guidance_weight: float = 1.0, temperature: 
     return dict(num_steps=DIFFUSION_STEPS, schedule="cosine", predict_epsilon=True,
                 clip_denoised=True, cond_dropout=0.25, use_guidance=use_guidance,
                 guidance_weight=guidance_weight, temperature=temperature, sampler="ddpm",
-                ddim_steps=20, warm_start_steps=warm_start_steps)
+                ddim_steps=20, warm_start_steps=warm_start_steps, loss_discount=1.0)
 
 
 # Transformer sizes per role (REFERENCE.md): the observation GPT, the reward and action
@@ -218,7 +218,8 @@ def paper_train(budget: float = 1.0) -> ml_collections.ConfigDict:
 
     def optimizer(role: str) -> dict:
         return dict(learning_rate=LEARNING_RATE[role], adam_eps=1e-8, grad_clip=0.0,
-                    ema_decay=0.995, ema_every=10, ema_start=int(round(EMA_START * budget)))
+                    ema_decay=0.995, ema_every=10, ema_start=int(round(EMA_START * budget)),
+                    warmup_steps=0, cosine_decay_steps=0, final_lr_fraction=0.1)
 
     return ml_collections.ConfigDict(dict(
         steps=steps, batch_size=BATCH_SIZE, observation=optimizer("observation"),

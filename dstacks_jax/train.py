@@ -50,8 +50,19 @@ class TrainState:
     modules: dict  # role -> ModuleState
 
 
+def learning_rate_schedule(cfg: OptimizerConfig) -> float | optax.Schedule:
+    """The constant rate, or warmup (linear from 0) then an optional cosine decay."""
+    if cfg.warmup_steps == 0 and cfg.cosine_decay_steps == 0:
+        return cfg.learning_rate
+    if cfg.cosine_decay_steps == 0:
+        return optax.linear_schedule(0.0, cfg.learning_rate, cfg.warmup_steps)
+    return optax.warmup_cosine_decay_schedule(
+        0.0, cfg.learning_rate, cfg.warmup_steps, cfg.warmup_steps + cfg.cosine_decay_steps,
+        end_value=cfg.learning_rate * cfg.final_lr_fraction)
+
+
 def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
-    adam = optax.adam(cfg.learning_rate, eps=cfg.adam_eps)
+    adam = optax.adam(learning_rate_schedule(cfg), eps=cfg.adam_eps)
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adam) if cfg.grad_clip > 0 else adam
 
 

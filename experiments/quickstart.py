@@ -38,7 +38,7 @@ def get_config() -> ml_collections.ConfigDict:
     # x0-prediction trains usable plans in a few thousand steps (Diffuser's Maze2D choice).
     diffusion = dict(num_steps=20, schedule="cosine", predict_epsilon=False, clip_denoised=True,
                      cond_dropout=0.25, use_guidance=False, guidance_weight=1.0, temperature=0.5,
-                     sampler="ddpm", ddim_steps=10, warm_start_steps=4)
+                     sampler="ddpm", ddim_steps=10, warm_start_steps=4, loss_discount=1.0)
     # No dropout: with a few thousand steps it only slows learning (action val MSE 0.176 with
     # dropout 0.1 vs 0.093 without after 2,000 steps).
     transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=128,
@@ -58,7 +58,8 @@ def get_config() -> ml_collections.ConfigDict:
     # A short run: a high learning rate and an EMA over the last ~100 steps (decay 0.99 every
     # step); a slow EMA (0.995 every 10 steps) would still hold mostly untrained weights.
     optimizer = dict(learning_rate=1e-3, adam_eps=1e-8, grad_clip=0.0, ema_decay=0.99,
-                     ema_every=1, ema_start=200)
+                     ema_every=1, ema_start=200, warmup_steps=0, cosine_decay_steps=0,
+                     final_lr_fraction=0.1)
     config.train = ml_collections.ConfigDict(dict(
         steps=3500, batch_size=32, observation=dict(optimizer), reward=dict(optimizer),
         action=dict(optimizer), log_every=100, checkpoint_every=3500, steps_per_call=50,

@@ -246,3 +246,27 @@ def test_action_transformer_transition_tokens(key):
     state = stack.init_state(params, jnp.zeros(3), jnp.ones(1), key)
     action, _ = jax.jit(stack.act)(params, state, jnp.zeros(3), jnp.ones(1), key)
     assert action.shape == (2,) and bool(jnp.all(jnp.isfinite(action)))
+
+
+def test_observation_loss_discount_reweights_plan_positions(key):
+    from dstacks_jax.data.windows import sample_batch
+    from dstacks_jax.train import window_from_batch
+
+    def observation_loss(discount):
+        module = tiny_module("diffusion", loss_discount=discount)
+        stack, dataset = _build(dataclasses.replace(tiny_stack_config(), observation=module))
+        params = stack.init_params(jax.random.PRNGKey(0))
+        window = window_from_batch(sample_batch(dataset, jax.random.PRNGKey(1), 8),
+                                   stack.config.goal_kind)
+        loss, metrics = stack.modules["observation"].loss(params["observation"], window, key)
+        return float(loss), float(metrics["weight_sum"])
+
+    plain, plain_weight = observation_loss(1.0)
+    discounted, discounted_weight = observation_loss(0.5)
+    # Same noise and windows: only the weights change (sum of 0.5**i over 8 positions < 8).
+    assert discounted_weight < plain_weight / 3
+    assert discounted != pytest.approx(plain, rel=1e-4)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="loss_discount"):
+            _build(dataclasses.replace(tiny_stack_config(),
+                                       observation=tiny_module("diffusion", loss_discount=bad)))

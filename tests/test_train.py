@@ -164,3 +164,25 @@ def test_missing_checkpoint_has_a_clear_error(tmp_path):
     os.makedirs(tmp_path / "empty")
     with pytest.raises(checkpoints.CheckpointError, match="no checkpoint found"):
         checkpoints.load_checkpoint(str(tmp_path / "empty"))
+
+
+def test_learning_rate_schedules_and_their_checks():
+    from dstacks_jax.configs import ConfigError, OptimizerConfig, validate_train
+    from dstacks_jax.train import learning_rate_schedule, make_optimizer
+
+    assert learning_rate_schedule(OptimizerConfig(learning_rate=1e-3)) == 1e-3
+    warm = learning_rate_schedule(OptimizerConfig(learning_rate=1e-3, warmup_steps=10))
+    assert [float(warm(i)) for i in (0, 5, 10, 1000)] == pytest.approx([0, 5e-4, 1e-3, 1e-3])
+    cosine = learning_rate_schedule(OptimizerConfig(learning_rate=1e-3, warmup_steps=10,
+                                                    cosine_decay_steps=100,
+                                                    final_lr_fraction=0.1))
+    assert [float(cosine(i)) for i in (10, 60, 110, 500)] == pytest.approx(
+        [1e-3, 5.5e-4, 1e-4, 1e-4], rel=1e-5)
+    # The optimizer follows the schedule: the first update of a warmup is zero.
+    params = {"w": jnp.ones(3)}
+    opt = make_optimizer(OptimizerConfig(learning_rate=1e-3, warmup_steps=10))
+    updates, _ = opt.update({"w": jnp.ones(3)}, opt.init(params), params)
+    assert float(jnp.abs(updates["w"]).max()) == 0.0
+    for bad in (dict(warmup_steps=-1), dict(cosine_decay_steps=-5), dict(final_lr_fraction=2.0)):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            validate_train(tiny_train_config(observation=OptimizerConfig(**bad)))

@@ -46,7 +46,8 @@ def make_observation_diffusion(cfg: StackConfig) -> Module:
         fixed = _history_mask(batch, horizon, cfg.obs_dim, last_known)
         if cfg.goal_inpaint:
             fixed = fixed | goal_mask(cfg, 1)[None]
-        weights = jnp.broadcast_to(window.valid[:, :, None], fixed.shape)
+        discount = mcfg.diffusion.loss_discount ** jnp.arange(horizon, dtype=jnp.float32)
+        weights = jnp.broadcast_to((window.valid * discount[None, :])[:, :, None], fixed.shape)
         return model.loss(params, window.observations, window.goal, fixed, weights, loss_key)
 
     def sample(params, context: Context, key):
