@@ -5,7 +5,7 @@
 
 Sized to finish in under 10 minutes on a 2-core CPU (data generation, compilation, training,
 32 evaluation episodes; results/quickstart_cpu.json). Stack, as the paper's Maze2D stack: a
-diffusion observation module (small temporal U-Net, x0-prediction, 20 DDPM steps) planning
+diffusion observation module (temporal U-Net of dim 32, x0-prediction, 20 DDPM steps) planning
 (x, y, vx, vy) over 128 steps with the goal inpainted at the plan end, and encoder-decoder
 transformer reward and action modules over 4 past + the current + 4 planned steps (the action
 transformer's tokens also carry o_{j+1} - o_j). Closed loop: every env step replans,
@@ -34,7 +34,10 @@ def get_config() -> ml_collections.ConfigDict:
         normalizer="cdf", gamma=0.99, returns_scale=1.0, reward_scale=1.0, val_fraction=0.05,
         split_seed=0))
 
-    unet = dict(dim=16, dim_mults=(1, 2, 4), kernel_size=5)
+    # dim 32: at dim 16 one training seed in three planned through walls (seed 1 scored -6.2,
+    # mean of seeds 0-2 55.1); at dim 32 seeds 0 / 1 / 2 score 101.5 / 85.8 / 129.8
+    # (results/quickstart_cpu.json), at 8 instead of 15 train steps/s.
+    unet = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5)
     # x0-prediction trains usable plans in a few thousand steps (Diffuser's Maze2D choice).
     diffusion = dict(num_steps=20, schedule="cosine", predict_epsilon=False, clip_denoised=True,
                      cond_dropout=0.25, use_guidance=False, guidance_weight=1.0, temperature=0.5,
