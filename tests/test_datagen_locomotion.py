@@ -313,3 +313,8 @@ def test_dataset_summary_counts_episodes_returns_and_flags(tmp_path):
     assert summary.main([path, "--out", str(tmp_path / "out")]) == 0
     written = json.loads((tmp_path / "out" / "hopper-test.json").read_text())
     assert written["episode_normalized_score"]["count"] == 2
+    # A Minari folder summarises too (it has no single file to hash).
+    from dstacks_jax.data.hdf5 import write_minari
+    write_minari(tmp_path / "minari", episodes, metadata={})
+    folder = summary.summarize_dataset(str(tmp_path / "minari"), env_name="hopper")
+    assert (folder["steps"], folder["episodes"], folder["sha256"]) == (5, 2, None)

@@ -7,7 +7,6 @@ the behaviour policy's score and the generator's metadata.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 from typing import Any
@@ -15,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from dstacks_jax.data.hdf5 import load_episodes
+from dstacks_jax.datagen.policy_files import file_sha256
 from dstacks_jax.envs.scores import normalized_score
 
 
@@ -51,8 +51,8 @@ def summarize_dataset(path: str, env_name: str | None = None) -> dict[str, Any]:
                 np.asarray(normalized_score(env_name, returns), np.float64))
         except (KeyError, ValueError):
             pass
-    with open(path, "rb") as f:
-        summary["sha256"] = hashlib.sha256(f.read()).hexdigest() if os.path.isfile(path) else None
+    # A Minari dataset is a folder: no single file to hash.
+    summary["sha256"] = file_sha256(path) if os.path.isfile(path) else None
     for key in ("dataset", "kind", "generator", "generator_config", "behaviour_policy",
                 "library_versions", "seed", "physics"):
         if key in meta:
