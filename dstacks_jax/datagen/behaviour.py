@@ -289,6 +289,10 @@ def _run_sac(cfg: BehaviourTrainConfig, log: Log, t0: float) -> tuple[list[Snaps
     def progress_fn(step: int, metrics: dict) -> None:
         ret = float(metrics.get("eval/episode_reward", float("nan")))
         forward = float(metrics.get("eval/episode_reward_forward", float("nan")))
+        if not np.isfinite(forward):  # at the first evaluation, not after all the training
+            raise RuntimeError("the training evaluation reported no finite "
+                               "eval/episode_reward_forward: the medium rule needs the env's "
+                               "reward_forward metric")
         if step == 0:
             params = _initial_policy(network, cfg.seed, env.observation_size)
         else:
@@ -342,10 +346,7 @@ def _write_policy_dir(cfg: BehaviourTrainConfig, snapshots: list[Snapshot], out_
     # Snapshot 0 (the untrained policy) is never the expert; it can be medium only if every
     # trained snapshot is worse than it, which the selection below cannot produce.
     scores = [s.eval_score for s in snapshots]
-    forward = [s.eval_forward for s in snapshots]
-    if not all(np.isfinite(forward)):
-        raise RuntimeError("training evaluations reported no eval/episode_reward_forward: the "
-                           "medium rule needs the env's reward_forward metric")
+    forward = [s.eval_forward for s in snapshots]  # finite: checked as each was taken
     medium, expert = select_medium_expert(scores[1:], cfg.medium_fraction, forward[1:])
     medium, expert = medium + 1, expert + 1
     os.makedirs(out_dir, exist_ok=True)
