@@ -41,9 +41,11 @@ WORKER = textwrap.dedent("""
     local_data = jax.device_put(dataset, jax.local_devices()[0])
     for _ in range(2):
         single, _ = single_step(single, local_data)
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(spread)]
-    ref = [np.asarray(x) for x in jax.tree_util.tree_leaves(jax.device_get(single))]
-    np.savez(out, *leaves, *ref, main=np.asarray(distributed.is_main_process()))
+    leaves = jax.tree_util.tree_leaves(spread)
+    ref = jax.tree_util.tree_leaves(jax.device_get(single))
+    np.savez(out, main=np.asarray(distributed.is_main_process()),
+             **{f"spread_{i}": np.asarray(x) for i, x in enumerate(leaves)},
+             **{f"single_{i}": np.asarray(x) for i, x in enumerate(ref)})
     print("WORKER OK", flush=True)
 """)
 
@@ -75,12 +77,10 @@ def test_two_processes_train_like_one_device(tmp_path):
         assert proc.returncode == 0 and "WORKER OK" in text, text[-3000:]
     results = [np.load(tmp_path / f"out{i}.npz") for i in range(2)]
     assert [bool(r["main"]) for r in results] == [True, False]
-    for r in results:
-        arrays = [r[f"arr_{i}"] for i in range(len(r.files) - 1)]
-        half = len(arrays) // 2
-        for spread, single in zip(arrays[:half], arrays[half:]):
-            np.testing.assert_allclose(spread, single, atol=1e-6)
-    # Both processes hold the same (replicated) trained parameters.
-    for a, b in zip((results[0][f] for f in results[0].files), (results[1][f] for f in results[1].files)):
-        if a.dtype != bool:
-            np.testing.assert_array_equal(a, b)
+    num_leaves = sum(name.startswith("spread_") for name in results[0].files)
+    assert num_leaves > 0
+    for i in range(num_leaves):
+        for r in results:
+            np.testing.assert_allclose(r[f"spread_{i}"], r[f"single_{i}"], atol=1e-6)
+        # Both processes hold the same (replicated) trained parameters.
+        np.testing.assert_array_equal(results[0][f"spread_{i}"], results[1][f"spread_{i}"])
