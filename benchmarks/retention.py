@@ -2,9 +2,9 @@
 observation module sampled by full DDPM, DDIM-N and warm start K, on the same seeds.
 
 Reports, per sampler: normalised score mean / stderr, its ratio to the full-DDPM score, denoiser
-calls per env step, and the wall time of the evaluation (timed on a second call, after the
-compiling one). The model is whatever the checkpoint holds (e.g. the quickstart's
-x0-prediction U-Net trained with 20 steps).
+calls per env step, and the wall time of the evaluation (one call, compiled ahead of time so
+that the timing holds no compilation and a long DDPM evaluation runs once). The model is
+whatever the checkpoint holds (e.g. the quickstart's x0-prediction U-Net trained with 20 steps).
 
   dstacks run --config experiments/quickstart.py --workdir /tmp/qs
   python -m benchmarks.retention --run_workdir=/tmp/qs --run_config=experiments/quickstart.py \\
@@ -64,15 +64,13 @@ def retention_rows(stack: DecisionStack, params: Any, env, num_episodes: int, se
         run = make_evaluate(variant.as_policy(params, target_return), env, num_episodes,
                             max_steps=max_steps)
         key = jax.random.PRNGKey(seed)
-        start = time.perf_counter()
-        jax.block_until_ready(run(key).returns)
-        first_s = time.perf_counter() - start
+        compile_s = run.precompile(key)
         start = time.perf_counter()
         result = run(key)
         jax.block_until_ready(result.returns)
         rows.append(dict(sampler=method, denoiser_calls=denoiser_calls(variant),
                          score_mean=result.score_mean, score_stderr=result.score_stderr,
-                         eval_s=time.perf_counter() - start, first_call_s=first_s))
+                         eval_s=time.perf_counter() - start, compile_s=compile_s))
     for row in rows:
         row["score_ratio"] = row["score_mean"] / rows[0]["score_mean"]
         row["speedup"] = rows[0]["eval_s"] / row["eval_s"]

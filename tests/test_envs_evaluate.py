@@ -91,6 +91,19 @@ def test_policy_state_and_keys_are_threaded_per_episode():
     assert not np.allclose(res.trajectories.observations, other.trajectories.observations)
 
 
+@pytest.mark.parametrize("backend", ["cpu", "mjx"])
+def test_precompiled_evaluation_equals_the_jitted_one(backend):
+    env = make("maze2d-umaze")
+    fn = make_evaluate(_goal_seeker(), env, 2, max_steps=6, backend=backend)
+    key = jax.random.PRNGKey(3)
+    before = fn(key)
+    assert fn.precompile(key) > 0.0
+    after = fn(key)
+    np.testing.assert_array_equal(after.returns, before.returns)
+    np.testing.assert_array_equal(after.lengths, before.lengths)
+    assert after.backend == before.backend == backend
+
+
 def test_backend_choice_and_bad_arguments():
     assert choose_backend("auto") == ("cpu" if jax.default_backend() == "cpu" else "mjx")
     assert choose_backend("mjx") == "mjx"

@@ -34,6 +34,7 @@ multiple of the device count). Rules:
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
@@ -216,6 +217,8 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
     progress: optional host callback progress(steps_done, max_steps), called from inside the
     jitted scan about 50 times per rollout (possibly out of order); results are unchanged.
     Single-device path only for now (ignored with `devices`).
+    evaluate_fn.precompile(key) -> seconds (single-device path): compiles ahead of time, so that
+    the next call times the rollout alone.
     """
     if devices is not None:
         return _make_sharded_evaluate(policy, env, num_episodes, max_steps=max_steps,
@@ -228,10 +231,20 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
                                   progress))
     name = getattr(env, "name", "")
 
+    compiled = {}
+
     def evaluate_fn(key: jax.Array) -> EvalResult:
-        returns, lengths, traj = rollout(key)
+        returns, lengths, traj = compiled.get("rollout", rollout)(key)
         return _result(name, returns, lengths, traj, physics)
 
+    def precompile(key: jax.Array) -> float:
+        """Compiles the rollout ahead of time; returns the seconds it took. A timed call after
+        it measures execution alone, so a long rollout need not run twice to be timed."""
+        start = time.perf_counter()
+        compiled["rollout"] = rollout.lower(key).compile()
+        return time.perf_counter() - start
+
+    evaluate_fn.precompile = precompile
     return evaluate_fn
 
 
