@@ -459,7 +459,8 @@ def write_json(path: str, script: str, options: dict[str, Any], payload: dict[st
         raise ValueError("--out is required: the path of the JSON record to write")
     record = {"script": script, "command": " ".join([sys.executable] + sys.argv),
               "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-              "device": device_info(), "versions": versions(), "options": options, **payload}
+              "device": device_info(), "versions": versions(),
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "options": options, **payload}
     text = json.dumps(record, indent=2, allow_nan=False)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
