@@ -9,8 +9,9 @@
 
 Output: config.output, or when empty $DSTACKS_DATA/hopper-<kind>.hdf5 (with -<N>steps when
 num_steps is set), where `load_dataset("hopper-<kind>")` finds it. physics="cpu" (MuJoCo
-C, the same numbers on any machine) is the default. The policies come from (GPU)
-`python -m dstacks_jax.datagen.behaviour --env hopper --out results/behaviour/hopper`.
+C, the same numbers on any machine) is the default. The policies come from
+`python -m dstacks_jax.datagen.behaviour --env hopper --out results/behaviour/hopper`
+(the committed ones: H100, 250 s, 1.0M env steps).
 """
 
 import ml_collections
