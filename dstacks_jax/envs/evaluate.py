@@ -231,17 +231,18 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
                                   progress))
     name = getattr(env, "name", "")
 
-    compiled = {}
+    run_rollout = rollout  # the jitted function, or its ahead-of-time executable once compiled
 
     def evaluate_fn(key: jax.Array) -> EvalResult:
-        returns, lengths, traj = compiled.get("rollout", rollout)(key)
+        returns, lengths, traj = run_rollout(key)
         return _result(name, returns, lengths, traj, physics)
 
     def precompile(key: jax.Array) -> float:
         """Compiles the rollout ahead of time; returns the seconds it took. A timed call after
         it measures execution alone, so a long rollout need not run twice to be timed."""
+        nonlocal run_rollout
         start = time.perf_counter()
-        compiled["rollout"] = rollout.lower(key).compile()
+        run_rollout = rollout.lower(key).compile()
         return time.perf_counter() - start
 
     evaluate_fn.precompile = precompile
