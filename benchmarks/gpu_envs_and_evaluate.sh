@@ -5,16 +5,8 @@
 # land in $OUT.
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_envs_and_evaluate.sh
 set -u
-export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
-OUT=${OUT:-results/bench}
-mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
-cat "$OUT/gpu.txt"
-if ls .whl/*.whl > /dev/null 2>&1; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
-        .whl/*.whl > /tmp/pip.log 2>&1 || tail -5 /tmp/pip.log
-    export PYTHONPATH="/tmp/site:$PYTHONPATH"
-fi
+source benchmarks/device_call_setup.sh results/bench
+install_carried_wheels /tmp/pip.log
 step() {  # step NAME TIMEOUT ARGS...: one benchmark invocation, its log kept in $OUT
     local name=$1 limit=$2; shift 2
     echo "=== $name"

@@ -5,12 +5,8 @@
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_sampler_variants.sh
 # PRESET=tiny runs the same steps at CPU size (a smoke test of this script).
 set -u
-export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
-OUT=${OUT:-results/bench}
 PRESET=${PRESET:-paper}  # tiny: also FAST=ddpm,ddim5,warm3 FAST_ACT=ddpm,warm3
-mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
-cat "$OUT/gpu.txt"
+source benchmarks/device_call_setup.sh results/bench
 step() {  # step NAME TIMEOUT ARGS...: one benchmark invocation, its log kept in $OUT
     local name=$1 limit=$2; shift 2
     echo "=== $name"

@@ -3,10 +3,7 @@
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_session.sh
 # Each step has its own time limit so that a slow step still leaves the others' results.
 set -u
-export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
-OUT=${OUT:-results/bench}
-mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+source benchmarks/device_call_setup.sh results/bench
 timeout 290 python3 -m benchmarks.sampler --preset=paper --dtypes=float32 \
     --batch_sizes=1,15,256 --samplers=ddpm,ddim20,warm20 --act_samplers=ddpm,warm20 \
     --repeats=3 --out="$OUT/sampler_f32.json" 2>&1 | tee "$OUT/sampler_f32.log" | tail -40

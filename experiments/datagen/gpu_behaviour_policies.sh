@@ -7,21 +7,14 @@
 # Usage on the GPU machine, from the repository root:
 #   bash experiments/datagen/gpu_behaviour_policies.sh
 set -u
-export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 # Three processes share the card: none may take JAX's default 75% of its memory.
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.25
-OUT=${OUT:-/tmp/behaviour_out}
 MAX_SECONDS=${MAX_SECONDS:-460}
 SNAPSHOT_EVERY=${SNAPSHOT_EVERY:-20000}
 ENVS=${ENVS:-hopper walker2d halfcheetah}
 WORK=$(mktemp -d)
-mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
-if ls .whl/*.whl > /dev/null 2>&1; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
-        .whl/*.whl > "$WORK/pip.log" 2>&1 || tail -5 "$WORK/pip.log"
-    export PYTHONPATH="/tmp/site:$PYTHONPATH"
-fi
+source benchmarks/device_call_setup.sh /tmp/behaviour_out
+install_carried_wheels "$WORK/pip.log"
 for env in $ENVS; do
     timeout $((MAX_SECONDS + 120)) python3 -m dstacks_jax.datagen.behaviour --env "$env" \
         --out "$WORK/$env" --max_seconds "$MAX_SECONDS" --snapshot_every "$SNAPSHOT_EVERY" \

@@ -1,0 +1,18 @@
+# Sourced, from the repository root, by every one-call GPU script (benchmarks/gpu_*.sh,
+# experiments/datagen/gpu_behaviour_policies.sh):
+#   source benchmarks/device_call_setup.sh DEFAULT_OUT
+# puts the repository on PYTHONPATH, makes $OUT (DEFAULT_OUT unless OUT is set) and records the
+# card in $OUT/gpu.txt. `install_carried_wheels LOG` installs the wheels carried in .whl/ (the
+# device machine has no package index) into /tmp/site and puts them on PYTHONPATH.
+export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
+OUT=${OUT:-$1}
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
+cat "$OUT/gpu.txt"
+
+install_carried_wheels() {  # install_carried_wheels LOG: a no-op without .whl/*.whl
+    ls .whl/*.whl > /dev/null 2>&1 || return 0
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
+        .whl/*.whl > "$1" 2>&1 || tail -5 "$1"
+    export PYTHONPATH="/tmp/site:$PYTHONPATH"
+}
