@@ -97,6 +97,8 @@ for _name, _help in [("obs_dim", "Observation dim."), ("act_dim", "Action dim.")
 flags.DEFINE_string("unet_mults", None, "U-Net dim_mults, comma separated.")
 flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul"],
                   "U-Net convolutions: lax convs, im2col GEMMs, or auto (see nets/conv.py).")
+flags.DEFINE_bool("step_tables", True, "Diffusion sampling computes the U-Net's level / "
+                  "condition embeddings once per plan (DiffusionConfig.step_tables).")
 flags.DEFINE_bool("guidance", None, "Classifier-free guidance (2B-batch forward per step).")
 flags.DEFINE_float("guidance_weight", None, "Guidance weight w.")
 flags.DEFINE_float("temperature", None, "Sampling noise temperature.")
@@ -127,7 +129,7 @@ def str_list(text: str) -> list[str]:
 
 def resolved_options(names: Sequence[str]) -> dict[str, Any]:
     """{name: value} of the shared size options plus `names`, for the JSON record."""
-    shared = ["preset", "warmup", "matmul_precision", "conv_impl"]
+    shared = ["preset", "warmup", "matmul_precision", "conv_impl", "step_tables"]
     sized = ["repeats", "matmul_size", "copy_mb", "obs_dim", "act_dim", "goal_dim", "unet_dim",
              "unet_mults", "unet_kernel", "horizon", "diffusion_steps", "guidance",
              "guidance_weight", "temperature", "context_history", "context_future",
@@ -174,6 +176,7 @@ def stack_config(method: str = "ddpm", dtype: str = "float32",
     diffusion = DiffusionConfig(num_steps=steps, use_guidance=option("guidance"),
                                 guidance_weight=option("guidance_weight"),
                                 temperature=option("temperature"),
+                                step_tables=FLAGS.step_tables,
                                 **diffusion_variant(method, steps))
     unet = UnetConfig(dim=option("unet_dim"),
                       dim_mults=tuple(int_list(option("unet_mults"), "unet_mults")),

@@ -54,6 +54,10 @@ class DiffusionConfig:
     sampler: str = "ddpm"  # ddpm | ddim
     ddim_steps: int = 20
     warm_start_steps: int = 0  # > 0: replan from the previous plan re-noised to this many steps
+    # Sampling computes the U-Net's level and condition embeddings (and every block's projection
+    # of them) once per plan, before the denoising loop; False: inside every step, as in
+    # training. Same samples up to float rounding.
+    step_tables: bool = True
     # Observation plans only: position i of the plan weighs loss_discount**i in the loss (1 = all
     # equal). The action module reads only the first few planned steps, so those must be the
     # most consistent with the real current observation.

@@ -12,6 +12,7 @@ import pytest
 from dstacks_jax.generative import (
     SCHEDULES,
     Inpaint,
+    StagedDenoiser,
     apply_inpaint,
     cosine_schedule,
     ddim_levels,
@@ -204,6 +205,43 @@ def test_inpainted_entries_exact(sampler, key):
     assert jnp.array_equal(out[inp.mask], inp.values[inp.mask])  # exact, values outside [-1, 1]
     free = out[~inp.mask]
     assert bool(jnp.all(jnp.isfinite(free))) and float(jnp.std(free)) > 0.0
+
+
+def staged_gaussian_denoiser(schedule, runs: list):
+    """gaussian_denoiser as a StagedDenoiser: prepare tabulates abar for levels < num_levels and
+    the per-example mean; `runs` records (num_levels, how often prepare ran on the device)."""
+
+    def prepare(num_levels, cond, use_cond):
+        mu = jnp.where(use_cond, MU_C, MU_U)
+        if cond is not None:
+            mu = mu + 0.1 * use_cond * cond[:, 0]
+        jax.debug.callback(lambda: runs.append(num_levels))
+        return {"abar": schedule.alphas_cumprod[:num_levels], "mu": mu}
+
+    def apply(x, k, tables):
+        a = tables["abar"][k][:, None, None]
+        mu = tables["mu"][:, None, None]
+        return jnp.sqrt(1.0 - a) * (x - jnp.sqrt(a) * mu) / (a * SIGMA**2 + 1.0 - a)
+
+    return StagedDenoiser(prepare=prepare, apply=apply)
+
+
+@pytest.mark.parametrize("sampler,levels", [("ddpm", 16), ("ddim", 16), ("warm_ddpm", 8),
+                                            ("warm_ddim", 8)])
+def test_staged_denoiser_prepares_once_and_matches(sampler, levels, key):
+    # Same samples as the one-stage denoiser, with prepare run once per sample (not per step)
+    # for exactly the levels the sampler visits.
+    s = cosine_schedule(16)
+    shape = (3, 6, 2)
+    cond = jax.random.normal(key, (3, 1))
+    run, runs = _samplers(s)[sampler], []
+    kw = dict(shape=shape, cond=cond, inpaint=random_inpaint(key, shape), use_guidance=True,
+              guidance_weight=1.8, temperature=0.5)
+    staged = jax.jit(lambda k: run(staged_gaussian_denoiser(s, runs), k, **kw))(key)
+    plain = jax.jit(lambda k: run(gaussian_denoiser(s), k, **kw))(key)
+    np.testing.assert_allclose(staged, plain, atol=1e-5)
+    jax.effects_barrier()
+    assert runs == [levels]
 
 
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim", "warm_ddpm"])

@@ -17,6 +17,7 @@ from dstacks_jax.nets import (
     count_params,
     mish,
     sinusoidal_embedding,
+    step_tables,
     unet_param_count,
 )
 
@@ -134,16 +135,45 @@ def test_unet_depends_on_time_step(unet_cond):
     assert np.max(np.abs(apply(params, x, t, cond) - apply(params, x, t + 5, cond))) > 1e-4
 
 
+def test_unet_step_tables_match_the_direct_call(unet_cond):
+    # Tables of levels 0..9 and a mixed condition, then rows looked up by t: same output as
+    # computing the embeddings inside the call, for any t (here t = 0 and 7, and 9).
+    model, params, apply, x, t, cond = unet_cond
+    use_cond = jnp.array([True, False])
+    tables = step_tables(model, params, 10, cond, use_cond)
+    assert tables.time["mid_res_0"].shape == (10, 32) and tables.cond["mid_res_0"].shape == (2, 32)
+    for steps in (t, jnp.array([9, 9])):
+        np.testing.assert_allclose(apply(params, x, steps, tables=tables),
+                                   apply(params, x, steps, cond, use_cond), atol=1e-5)
+    # Tables of another condition give another output (the condition part is used).
+    other = step_tables(model, params, 10, cond + 1.0, use_cond)
+    assert np.max(np.abs(apply(params, x, t, tables=other) - apply(params, x, t, tables=tables))) > 1e-4
+
+
+def test_unet_step_tables_reject_bad_arguments(unet_cond):
+    model, params, apply, x, t, cond = unet_cond
+    tables = step_tables(model, params, 10, cond)
+    with pytest.raises(ValueError, match="cond and use_cond must be None"):
+        apply(params, x, t, cond, tables=tables)
+    with pytest.raises(ValueError, match="batch 2, x has batch 1"):
+        apply(params, x[:1], t[:1], tables=tables)
+    with pytest.raises(ValueError, match="cond of shape"):
+        step_tables(model, params, 10)
+    with pytest.raises(ValueError, match="cond_dim=2"):
+        step_tables(model, params, 10, cond[:, :1])
+
+
 def test_unet_keeps_full_resolution_skip(unet_cond):
     # The last up level sees concat(upsampled, full-resolution skip): 2 * dim input channels.
     _, params, *_ = unet_cond
     p = params["params"]
     assert p["up_0_res_0"]["ConvBlock_0"]["Conv_0"]["kernel"].shape == (5, 2 * 16, 16)
     assert p["up_1_res_0"]["ConvBlock_0"]["Conv_0"]["kernel"].shape == (5, 2 * 32, 16)
-    assert p["time_dense_0"]["kernel"].shape == (16, 64)
-    assert p["cond_dense_1"]["kernel"].shape == (16, 64)
-    # Residual blocks see concat(time, cond) = 2 * dim.
-    assert p["down_0_res_0"]["Dense_0"]["kernel"].shape == (32, 16)
+    emb = p["step_embedding"]
+    assert emb["time_dense_0"]["kernel"].shape == (16, 64)
+    assert emb["cond_dense_1"]["kernel"].shape == (16, 64)
+    # Residual blocks project concat(time, cond) = 2 * dim.
+    assert emb["down_0_res_0"]["kernel"].shape == (32, 16)
 
 
 def _expected_unet_params(c_in, dim, mults, cond_dim, k=5):

@@ -5,6 +5,7 @@ from dstacks_jax.generative.autoregressive import autoregressive_sample, teacher
 from dstacks_jax.generative.diffusion import (
     SAMPLERS,
     Inpaint,
+    StagedDenoiser,
     apply_inpaint,
     ddim_levels,
     ddim_sample,
@@ -32,6 +33,7 @@ __all__ = [
     "SCHEDULES",
     "DiffusionSchedule",
     "Inpaint",
+    "StagedDenoiser",
     "apply_inpaint",
     "autoregressive_sample",
     "cosine_schedule",

@@ -3,7 +3,8 @@
 Conventions
 - A denoiser is a function `denoise_fn(x_t: [B, H, C], k: [B] int32, cond: [B, D] | None,
   use_cond: [B] bool) -> [B, H, C]`, a closure over parameters built by the caller. Its output is
-  the noise epsilon (predict_epsilon=True) or x_0.
+  the noise epsilon (predict_epsilon=True) or x_0. The samplers also take a `StagedDenoiser`,
+  whose work that depends on the level and the condition alone runs once, before the loop.
 - Level k runs 0..K-1, k = K-1 the noisiest.
 - Nothing here is jitted itself: call it inside the caller's `jax.jit` (with parameters passed as
   jit arguments, so new parameters do not recompile). Shapes, step counts, `use_guidance`,
@@ -13,7 +14,7 @@ Conventions
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import flax.struct
 import jax
@@ -23,6 +24,18 @@ import numpy as np
 from dstacks_jax.generative.schedules import DiffusionSchedule
 
 DenoiseFn = Callable[[jax.Array, jax.Array, Optional[jax.Array], jax.Array], jax.Array]
+
+
+class StagedDenoiser(NamedTuple):
+    """A denoiser in two stages, so a sampler can take what does not depend on x_t out of its loop.
+
+    prepare(num_levels: int (static), cond: [B, D] | None, use_cond: [B] bool) -> tables (a pytree
+    valid for levels 0..num_levels-1); apply(x_t: [B, H, C], k: [B] int32, tables) -> [B, H, C],
+    equal (up to float rounding) to the one-stage denoiser's output for the same cond / use_cond.
+    """
+
+    prepare: Callable[[int, Optional[jax.Array], jax.Array], Any]
+    apply: Callable[[jax.Array, jax.Array, Any], jax.Array]
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,33 +225,38 @@ def diffusion_loss(
 # --------------------------------------------------------------------------------------------
 
 
-def _model_output(
-    denoise_fn: DenoiseFn,
-    x: jax.Array,
-    k: jax.Array,
-    cond: jax.Array | None,
-    use_guidance: bool,
-    guidance_weight: float | jax.Array,
-) -> jax.Array:
-    """Denoiser output at the scalar level k, with classifier-free guidance if use_guidance.
+GuidedFn = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+def _bind_denoiser(denoise_fn: DenoiseFn | StagedDenoiser, g: "_Guide", batch: int,
+                   num_levels: int) -> GuidedFn:
+    """The denoiser output at a scalar level k for x: [B, H, C], with classifier-free guidance if
+    g.use_guidance; a StagedDenoiser's prepare runs here, once, outside the sampler's loop.
 
     Guidance is one batched forward over concat([x, x]) with use_cond = [True]*B + [False]*B, then
     out_u + w (out_c - out_u) (the same combination for eps or x0 outputs).
     """
-    batch = x.shape[0]
-    k_vec = jnp.full((batch,), k, dtype=jnp.int32)
-    if not use_guidance:
-        use_cond = jnp.full((batch,), cond is not None, dtype=bool)
-        return denoise_fn(x, k_vec, cond, use_cond)
-    use_cond = jnp.concatenate([jnp.ones((batch,), bool), jnp.zeros((batch,), bool)])
-    out = denoise_fn(
-        jnp.concatenate([x, x], axis=0),
-        jnp.concatenate([k_vec, k_vec], axis=0),
-        jnp.concatenate([cond, cond], axis=0),
-        use_cond,
-    )
-    out_c, out_u = out[:batch], out[batch:]
-    return out_u + _scale(guidance_weight, out_u, "guidance_weight") * (out_c - out_u)
+    copies = 2 if g.use_guidance else 1
+    if g.use_guidance:
+        cond = jnp.concatenate([g.cond, g.cond], axis=0)
+        use_cond = jnp.concatenate([jnp.ones((batch,), bool), jnp.zeros((batch,), bool)])
+    else:
+        cond, use_cond = g.cond, jnp.full((batch,), g.cond is not None, dtype=bool)
+    if isinstance(denoise_fn, StagedDenoiser):
+        tables = denoise_fn.prepare(num_levels, cond, use_cond)
+        forward = lambda x, k_vec: denoise_fn.apply(x, k_vec, tables)
+    else:
+        forward = lambda x, k_vec: denoise_fn(x, k_vec, cond, use_cond)
+
+    def guided(x: jax.Array, k: jax.Array) -> jax.Array:
+        k_vec = jnp.full((copies * batch,), k, dtype=jnp.int32)
+        if not g.use_guidance:
+            return forward(x, k_vec)
+        out = forward(jnp.concatenate([x, x], axis=0), k_vec)
+        out_c, out_u = out[:batch], out[batch:]
+        return out_u + _scale(g.guidance_weight, out_u, "guidance_weight") * (out_c - out_u)
+
+    return guided
 
 
 def _predict_x0(
@@ -262,20 +280,22 @@ class _Guide(flax.struct.PyTreeNode):
     predict_epsilon: bool = flax.struct.field(pytree_node=False)
 
 
-def _denoised(denoise_fn: DenoiseFn, schedule: DiffusionSchedule, x, k, g: _Guide):
+def _denoised(guided: GuidedFn, schedule: DiffusionSchedule, x, k, g: _Guide):
     """(x0 estimate, raw denoiser output) at scalar level k, x0 clipped if asked."""
-    out = _model_output(denoise_fn, x, k, g.cond, g.use_guidance, g.guidance_weight)
+    out = guided(x, k)
     x0 = _predict_x0(schedule, x, k, out, g.predict_epsilon)
     if g.clip_denoised:
         x0 = jnp.clip(x0, -1.0, 1.0)
     return x0, out
 
 
-def _ddpm_loop(denoise_fn, schedule, x, levels: jax.Array, key, g: _Guide) -> jax.Array:
-    """Ancestral DDPM steps over the descending integer levels [N] (ending at 0), one scan."""
+def _ddpm_loop(denoise_fn, schedule, x, levels: np.ndarray, key, g: _Guide) -> jax.Array:
+    """Ancestral DDPM steps over the descending static integer levels [N] (ending at 0), one
+    scan."""
+    guided = _bind_denoiser(denoise_fn, g, x.shape[0], int(levels[0]) + 1)
 
     def step(x, k):
-        x0, _ = _denoised(denoise_fn, schedule, x, k, g)
+        x0, _ = _denoised(guided, schedule, x, k, g)
         mean = schedule.posterior_mean_coef1[k] * x0 + schedule.posterior_mean_coef2[k] * x
         # No noise at the last step (k = 0): its posterior variance is zero.
         std = jnp.where(k > 0, jnp.exp(0.5 * schedule.posterior_log_variance_clipped[k]), 0.0)
@@ -283,16 +303,18 @@ def _ddpm_loop(denoise_fn, schedule, x, levels: jax.Array, key, g: _Guide) -> ja
         x = mean + std * _scale(g.temperature, x, "temperature") * noise
         return apply_inpaint(x, g.inpaint), None
 
-    x, _ = jax.lax.scan(step, x, levels)
+    x, _ = jax.lax.scan(step, x, jnp.asarray(levels))
     return x
 
 
-def _ddim_loop(denoise_fn, schedule, x, levels, prev_levels, key, g: _Guide, eta) -> jax.Array:
-    """DDIM steps from levels[i] to prev_levels[i] (-1 = clean data), one scan."""
+def _ddim_loop(denoise_fn, schedule, x, levels: np.ndarray, prev_levels: np.ndarray, key,
+               g: _Guide, eta) -> jax.Array:
+    """DDIM steps from the static levels[i] to prev_levels[i] (-1 = clean data), one scan."""
+    guided = _bind_denoiser(denoise_fn, g, x.shape[0], int(levels.max()) + 1)
 
     def step(x, ks):
         k, k_prev = ks
-        x0, out = _denoised(denoise_fn, schedule, x, k, g)
+        x0, out = _denoised(guided, schedule, x, k, g)
         abar = schedule.alphas_cumprod[k]
         abar_prev = jnp.where(k_prev >= 0, schedule.alphas_cumprod[jnp.maximum(k_prev, 0)], 1.0)
         if g.predict_epsilon and not g.clip_denoised:
@@ -306,7 +328,7 @@ def _ddim_loop(denoise_fn, schedule, x, levels, prev_levels, key, g: _Guide, eta
         x = jnp.sqrt(abar_prev) * x0 + direction + noise
         return apply_inpaint(x, g.inpaint), None
 
-    x, _ = jax.lax.scan(step, x, (levels, prev_levels))
+    x, _ = jax.lax.scan(step, x, (jnp.asarray(levels), jnp.asarray(prev_levels)))
     return x
 
 
@@ -348,7 +370,7 @@ def _make_guide(shape, cond, inpaint, guidance_weight, use_guidance, temperature
 
 
 def ddpm_sample(
-    denoise_fn: DenoiseFn,
+    denoise_fn: DenoiseFn | StagedDenoiser,
     schedule: DiffusionSchedule,
     key: jax.Array,
     *,
@@ -372,12 +394,12 @@ def ddpm_sample(
     init_key, loop_key = jax.random.split(key)
     x = jax.random.normal(init_key, tuple(shape), jnp.float32)
     x = apply_inpaint(x * _scale(g.temperature, x, "temperature"), g.inpaint)
-    levels = jnp.arange(schedule.num_steps - 1, -1, -1, dtype=jnp.int32)
+    levels = np.arange(schedule.num_steps - 1, -1, -1, dtype=np.int32)
     return _ddpm_loop(denoise_fn, schedule, x, levels, loop_key, g)
 
 
 def ddim_sample(
-    denoise_fn: DenoiseFn,
+    denoise_fn: DenoiseFn | StagedDenoiser,
     schedule: DiffusionSchedule,
     key: jax.Array,
     *,
@@ -409,8 +431,7 @@ def ddim_sample(
 
 def _ddim_from(denoise_fn, schedule, x, levels: np.ndarray, key, g: _Guide, eta) -> jax.Array:
     prev = np.concatenate([levels[1:], [-1]]).astype(np.int32)
-    return _ddim_loop(denoise_fn, schedule, x, jnp.asarray(levels), jnp.asarray(prev), key, g,
-                      jnp.asarray(eta, jnp.float32))
+    return _ddim_loop(denoise_fn, schedule, x, levels, prev, key, g, jnp.asarray(eta, jnp.float32))
 
 
 def shift_plan(plan: jax.Array, shift: int | jax.Array) -> jax.Array:
@@ -424,7 +445,7 @@ SAMPLERS = ("ddpm", "ddim")
 
 
 def warm_start_sample(
-    denoise_fn: DenoiseFn,
+    denoise_fn: DenoiseFn | StagedDenoiser,
     schedule: DiffusionSchedule,
     key: jax.Array,
     *,
@@ -467,7 +488,7 @@ def warm_start_sample(
     k_start = jnp.full((shape[0],), start_step - 1, dtype=jnp.int32)
     x = apply_inpaint(q_sample(schedule, plan, k_start, noise), g.inpaint)
     if sampler == "ddpm":
-        levels = jnp.arange(start_step - 1, -1, -1, dtype=jnp.int32)
+        levels = np.arange(start_step - 1, -1, -1, dtype=np.int32)
         return _ddpm_loop(denoise_fn, schedule, x, levels, loop_key, g)
     steps = start_step if num_sample_steps is None else num_sample_steps
     return _ddim_from(denoise_fn, schedule, x, ddim_levels(start_step, steps), loop_key, g, eta)

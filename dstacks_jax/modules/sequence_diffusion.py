@@ -17,7 +17,7 @@ from dstacks_jax.configs import ModuleConfig
 from dstacks_jax.generative import diffusion as gd
 from dstacks_jax.generative.schedules import make_schedule
 from dstacks_jax.modules.base import dtype_from_name, pad_length
-from dstacks_jax.nets import TemporalUnet
+from dstacks_jax.nets import TemporalUnet, step_tables
 from dstacks_jax.nets.conv import resolve_conv_impl
 
 
@@ -47,6 +47,13 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
             return net.apply(params, x, k, cond, use_cond).astype(x.dtype)
         return denoise_fn
 
+    def staged_denoiser(params) -> gd.StagedDenoiser:
+        """The sampling denoiser: level and condition embeddings tabulated once per plan."""
+        prepare = lambda num_levels, cond, use_cond: step_tables(net, params, num_levels, cond,
+                                                                  use_cond)
+        apply = lambda x, k, tables: net.apply(params, x, k, tables=tables).astype(x.dtype)
+        return gd.StagedDenoiser(prepare=prepare, apply=apply)
+
     def init(key: jax.Array):
         x = jnp.zeros((1, padded, channels), jnp.float32)
         return net.init(key, x, jnp.zeros((1,), jnp.int32), jnp.zeros((1, goal_dim), jnp.float32),
@@ -67,7 +74,7 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
         common = dict(cond=goal, inpaint=inpaint, guidance_weight=dcfg.guidance_weight,
                       use_guidance=dcfg.use_guidance, temperature=dcfg.temperature,
                       clip_denoised=dcfg.clip_denoised, predict_epsilon=dcfg.predict_epsilon)
-        denoise_fn = denoiser(params)
+        denoise_fn = staged_denoiser(params) if dcfg.step_tables else denoiser(params)
         if previous is not None and dcfg.warm_start_steps > 0:
             x = gd.warm_start_sample(denoise_fn, schedule, key, previous_plan=pad(previous, 0.0),
                                      shift=shift, start_step=dcfg.warm_start_steps,

@@ -18,6 +18,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+import flax.struct
 
 from dstacks_jax.nets.conv import CONV_IMPLS, MatmulConvTranspose, matmul_conv_general_dilated
 from dstacks_jax.nets.embeddings import mish, sinusoidal_embedding
@@ -54,10 +55,10 @@ class ConvBlock(nn.Module):
 
 
 class ResidualBlock(nn.Module):
-    """Two ConvBlocks with the step embedding (Mish -> Dense) added after the first; 1x1 conv shortcut
-    when the channel count changes.
+    """Two ConvBlocks with the block's step-embedding projection added after the first; 1x1 conv
+    shortcut when the channel count changes.
 
-    x: [B, H, C_in], emb: [B, E] -> [B, H, features].
+    x: [B, H, C_in], projection: [B, features] -> [B, H, features].
     """
 
     features: int
@@ -67,15 +68,83 @@ class ResidualBlock(nn.Module):
     conv_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x: jax.Array, emb: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, projection: jax.Array) -> jax.Array:
         block = lambda: ConvBlock(self.features, self.kernel_size, self.num_groups, self.dtype,
                                   self.conv_impl)
         h = block()(x)
-        e = nn.Dense(self.features, dtype=self.dtype, param_dtype=jnp.float32)(mish(emb))
-        h = block()(h + e[:, None, :])
+        h = block()(h + projection.astype(h.dtype)[:, None, :])
         if x.shape[-1] != self.features:
             x = conv1d(self.features, 1, self.conv_impl, self.dtype, name="Conv_0")(x)
         return h + x
+
+
+class StepTables(flax.struct.PyTreeNode):
+    """Every residual block's step-embedding projection, Dense(mish(concat[time, cond])), in two
+    parts that add up to it: the level part (bias included) and the condition part.
+
+    time: {block name: [N, F]}, row n for level n (or for example n, on the direct path).
+    cond: {block name: [B, F]}, or None for an unconditional model.
+    """
+
+    time: dict[str, jax.Array]
+    cond: dict[str, jax.Array] | None
+
+
+class BlockProjection(nn.Module):
+    """One block's Dense(E -> features) on mish(concat[time, cond]), applied to each part alone:
+    mish(concat[a, c]) @ W = mish(a) @ W[:len(a)] + mish(c) @ W[len(a):]. Same parameters as one
+    nn.Dense (kernel [E, features], bias).
+
+    time_act: [N, Dt], cond_act: [B, Dc] | None (already through mish) -> ([N, F], [B, F] | None).
+    """
+
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, time_act: jax.Array, cond_act: jax.Array | None):
+        split = time_act.shape[-1]
+        width = split + (0 if cond_act is None else cond_act.shape[-1])
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (width, self.features),
+                            jnp.float32).astype(self.dtype)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,),
+                          jnp.float32).astype(self.dtype)
+        time = time_act.astype(self.dtype) @ kernel[:split] + bias[None, :]
+        cond = None if cond_act is None else cond_act.astype(self.dtype) @ kernel[split:]
+        return time, cond
+
+
+class StepEmbedding(nn.Module):
+    """Level and condition embeddings of the U-Net and every residual block's projection of them.
+
+    blocks: ((block name, features), ...). cond_dim = 0: unconditional.
+    t: [N] levels, cond: [B, cond_dim] | None, use_cond: [B] bool | None (None = all True)
+    -> StepTables (time rows follow t, cond rows follow cond).
+    """
+
+    dim: int
+    cond_dim: int
+    blocks: tuple[tuple[str, int], ...]
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, t: jax.Array, cond: jax.Array | None, use_cond: jax.Array | None):
+        dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
+        temb = sinusoidal_embedding(t, self.dim).astype(self.dtype)
+        temb = dense(self.dim, "time_dense_1")(mish(dense(4 * self.dim, "time_dense_0")(temb)))
+        cond_act = None
+        if self.cond_dim > 0:
+            c = mish(dense(self.dim, "cond_dense_0")(cond.astype(self.dtype)))
+            c = dense(self.dim, "cond_dense_2")(mish(dense(4 * self.dim, "cond_dense_1")(c)))
+            if use_cond is not None:
+                # A False entry is the null condition: a zero embedding (classifier-free guidance).
+                c = c * use_cond.astype(c.dtype)[:, None]
+            cond_act = mish(c)
+        time_act, time, conds = mish(temb), {}, {}
+        for name, features in self.blocks:
+            time[name], conds[name] = BlockProjection(features, self.dtype, name=name)(
+                time_act, cond_act)
+        return StepTables(time=time, cond=conds if self.cond_dim > 0 else None)
 
 
 class TemporalUnet(nn.Module):
@@ -111,7 +180,7 @@ class TemporalUnet(nn.Module):
         if self.cond_dim < 0:
             raise ValueError(f"TemporalUnet: cond_dim must be >= 0, got {self.cond_dim}")
 
-    def _check_inputs(self, x, t, cond, use_cond) -> None:
+    def _check_x_t(self, x, t) -> None:
         if x.ndim != 3:
             raise ValueError(f"TemporalUnet: x must have shape [B, H, C_in], got shape {x.shape}")
         batch, horizon = x.shape[0], x.shape[1]
@@ -122,6 +191,10 @@ class TemporalUnet(nn.Module):
                 f"{divisor} (dim_mults={self.dim_mults}) so the output length equals H")
         if t.shape != (batch,):
             raise ValueError(f"TemporalUnet: t must have shape [B]=({batch},), got shape {t.shape}")
+
+    def _check_inputs(self, x, t, cond, use_cond) -> None:
+        self._check_x_t(x, t)
+        batch = x.shape[0]
         if self.cond_dim == 0:
             if cond is not None or use_cond is not None:
                 raise ValueError("TemporalUnet: cond/use_cond given but cond_dim=0 (unconditional model)")
@@ -138,19 +211,37 @@ class TemporalUnet(nn.Module):
             raise ValueError(
                 f"TemporalUnet: use_cond must have shape [B]=({batch},), got shape {use_cond.shape}")
 
-    def _embedding(self, t, cond, use_cond) -> jax.Array:
-        """Step (+ condition) embedding fed to every residual block: [B, dim] or [B, 2 * dim]."""
-        dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
-        temb = sinusoidal_embedding(t, self.dim).astype(self.dtype)
-        temb = dense(self.dim, "time_dense_1")(mish(dense(4 * self.dim, "time_dense_0")(temb)))
-        if self.cond_dim == 0:
-            return temb
-        c = mish(dense(self.dim, "cond_dense_0")(cond.astype(self.dtype)))
-        c = dense(self.dim, "cond_dense_2")(mish(dense(4 * self.dim, "cond_dense_1")(c)))
-        if use_cond is not None:
-            # A False entry is the null condition: a zero embedding (classifier-free guidance).
-            c = c * use_cond.astype(c.dtype)[:, None]
-        return jnp.concatenate([temb, c], axis=-1)
+    def _check_tables(self, x, t, cond, use_cond, tables: StepTables) -> None:
+        if cond is not None or use_cond is not None:
+            raise ValueError("TemporalUnet: with tables, cond and use_cond must be None (the "
+                             "tables already hold the condition)")
+        self._check_x_t(x, t)
+        if (tables.cond is None) != (self.cond_dim == 0):
+            raise ValueError(f"TemporalUnet: tables of a {'un' if tables.cond is None else ''}"
+                             f"conditional model given to one with cond_dim={self.cond_dim}")
+        if tables.cond is not None:
+            rows = next(iter(tables.cond.values())).shape[0]
+            if rows != x.shape[0]:
+                raise ValueError(f"TemporalUnet: tables hold a condition of batch {rows}, x has "
+                                 f"batch {x.shape[0]}")
+
+    def _channels(self) -> list[int]:
+        return [self.dim * m for m in self.dim_mults]
+
+    def _blocks(self) -> tuple[tuple[str, int], ...]:
+        """(name, output channels) of every residual block, in __call__'s order."""
+        channels, n = self._channels(), len(self.dim_mults)
+        blocks = [(f"down_{i}_res_{j}", ch) for i, ch in enumerate(channels) for j in (0, 1)]
+        blocks += [(f"mid_res_{j}", channels[-1]) for j in (0, 1)]
+        blocks += [(f"up_{i}_res_{j}", channels[max(i - 1, 0)])
+                   for i in reversed(range(n)) for j in (0, 1)]
+        return tuple(blocks)
+
+    @nn.nowrap
+    def step_embedding(self, name: str | None = None) -> StepEmbedding:
+        """The submodule holding the level / condition MLPs and the blocks' projections (a child
+        when called inside __call__, a stand-alone module outside)."""
+        return StepEmbedding(self.dim, self.cond_dim, self._blocks(), self.dtype, name=name)
 
     def _upsample(self, features: int, name: str) -> nn.Module:
         if self.conv_impl == "matmul":
@@ -160,38 +251,51 @@ class TemporalUnet(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, t: jax.Array, cond: jax.Array | None = None,
-                 use_cond: jax.Array | None = None) -> jax.Array:
+                 use_cond: jax.Array | None = None, tables: StepTables | None = None) -> jax.Array:
         """x: [B, H, C_in], t: [B] step, cond: [B, cond_dim] | None, use_cond: [B] bool | None
-        (None = all True) -> [B, H, out_dim] float32."""
+        (None = all True) -> [B, H, out_dim] float32.
+
+        tables: the output of `step_tables` (levels 0..N-1 and a condition of batch B), computed
+        once for a whole sampling loop; then t indexes its rows and cond / use_cond stay None.
+        """
         self._check_config()
         t = jnp.asarray(t)
         cond = None if cond is None else jnp.asarray(cond)
         use_cond = None if use_cond is None else jnp.asarray(use_cond)
-        self._check_inputs(x, t, cond, use_cond)
-        emb = self._embedding(t, cond, use_cond)
-        res = lambda n, name: ResidualBlock(n, self.kernel_size, self.num_groups, self.dtype,
-                                            self.conv_impl, name=name)
-        channels = [self.dim * m for m in self.dim_mults]
+        if tables is None:
+            self._check_inputs(x, t, cond, use_cond)
+            tables = self.step_embedding(name="step_embedding")(t, cond, use_cond)
+            rows = None
+        else:
+            self._check_tables(x, t, cond, use_cond, tables)
+            rows = t
+
+        def res(h: jax.Array, features: int, name: str) -> jax.Array:
+            block = ResidualBlock(features, self.kernel_size, self.num_groups, self.dtype,
+                                  self.conv_impl, name=name)
+            return block(h, _projection(tables, name, rows))
+
+        channels = self._channels()
         n = len(channels)
 
         h = x.astype(self.dtype)
         skips = []
         for i, ch in enumerate(channels):
-            h = res(ch, f"down_{i}_res_0")(h, emb)
-            h = res(ch, f"down_{i}_res_1")(h, emb)
+            h = res(h, ch, f"down_{i}_res_0")
+            h = res(h, ch, f"down_{i}_res_1")
             skips.append(h)
             if i < n - 1:
                 h = conv1d(ch, 3, self.conv_impl, self.dtype, strides=(2,), padding=((1, 1),),
                            name=f"down_{i}_downsample")(h)
 
-        h = res(channels[-1], "mid_res_0")(h, emb)
-        h = res(channels[-1], "mid_res_1")(h, emb)
+        h = res(h, channels[-1], "mid_res_0")
+        h = res(h, channels[-1], "mid_res_1")
 
         for i in reversed(range(n)):
             out_ch = channels[max(i - 1, 0)]
             h = jnp.concatenate([h, skips.pop()], axis=-1)
-            h = res(out_ch, f"up_{i}_res_0")(h, emb)
-            h = res(out_ch, f"up_{i}_res_1")(h, emb)
+            h = res(h, out_ch, f"up_{i}_res_0")
+            h = res(h, out_ch, f"up_{i}_res_1")
             if i > 0:
                 # Padding k - 1 - p = 2 per side is PyTorch's ConvTranspose1d(k=4, s=2, p=1): length 2L.
                 h = self._upsample(out_ch, f"up_{i}_upsample")(h)
@@ -201,6 +305,35 @@ class TemporalUnet(nn.Module):
         final_conv = nn.Conv(self.out_dim, (1,), dtype=jnp.float32, param_dtype=jnp.float32,
                              name="final_conv")
         return final_conv(h.astype(jnp.float32))
+
+
+def _projection(tables: StepTables, name: str, rows: jax.Array | None) -> jax.Array:
+    """Block `name`'s projection for the batch: [B, F]. rows: [B] table rows (the examples' levels)
+    or None when the time part already has one row per example."""
+    time = tables.time[name] if rows is None else jnp.take(tables.time[name], rows, axis=0)
+    return time if tables.cond is None else time + tables.cond[name]
+
+
+def step_tables(net: TemporalUnet, params, num_levels: int, cond: jax.Array | None = None,
+                use_cond: jax.Array | None = None) -> StepTables:
+    """Each block's projection of levels 0..num_levels-1 (time part) and of `cond` (condition
+    part), for `net.apply(params, x, t, tables=...)` at any t < num_levels.
+
+    A sampler calls this once, before its loop, so the level and condition MLPs and the blocks'
+    projections (about 20 small GEMMs) leave every denoising step.
+    cond: [B, cond_dim] | None, use_cond: [B] bool | None (None = all True).
+    """
+    if cond is not None:
+        cond = jnp.asarray(cond)
+        if net.cond_dim == 0 or cond.ndim != 2 or cond.shape[1] != net.cond_dim:
+            raise ValueError(f"step_tables: cond must have shape [B, cond_dim={net.cond_dim}], "
+                             f"got {cond.shape}")
+    elif net.cond_dim > 0:
+        raise ValueError(f"step_tables: cond of shape [B, {net.cond_dim}] is required "
+                         f"(cond_dim={net.cond_dim})")
+    levels = jnp.arange(num_levels, dtype=jnp.int32)
+    variables = {"params": params["params"]["step_embedding"]}
+    return net.step_embedding().apply(variables, levels, cond, use_cond)
 
 
 def count_params(params) -> int:
