@@ -26,7 +26,10 @@ from dstacks_jax.data.normalizers import (DataNormalizers, data_normalizers_from
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.train import TrainState, init_train_state
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Why each older format cannot be read: retrain, or load with the library version that wrote it.
+OLD_FORMATS = {1: "format 1 kept each U-Net residual block's step projection in the block; "
+                  "format 2 (2026-12-13) keeps all of them under the U-Net's step_embedding"}
 ITEMS = ("state", "normalizers", "meta")
 
 
@@ -79,9 +82,12 @@ def read_meta(directory: str, step: int | None = None) -> tuple[int, dict]:
     manager = _manager(directory)
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     manager.close()
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{directory}: checkpoint format {meta.get('format_version')} is not "
-                              f"the supported format {FORMAT_VERSION}")
+    found = meta.get("format_version")
+    if found != FORMAT_VERSION:
+        why = OLD_FORMATS.get(found, "")
+        raise CheckpointError(f"{directory}: checkpoint format {found} (written by dstacks_jax "
+                              f"{meta.get('library_version')}) is not the supported format "
+                              f"{FORMAT_VERSION}" + (f": {why}" if why else ""))
     return step, meta
 
 

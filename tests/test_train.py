@@ -104,6 +104,16 @@ def test_checkpoint_round_trip_is_exact(tmp_path, key):
     assert restored_stack.normalizers.reward_scale == stack.normalizers.reward_scale
 
 
+def test_checkpoint_of_an_older_format_is_refused(tmp_path, key, monkeypatch):
+    stack, dataset, cfg = _setup(FAST)
+    monkeypatch.setattr(checkpoints, "FORMAT_VERSION", 1)
+    checkpoints.save_checkpoint(str(tmp_path), init_train_state(stack, cfg, key), stack, cfg)
+    monkeypatch.undo()
+    with pytest.raises(checkpoints.CheckpointError, match="format 1 .* supported format 2: .*"
+                                                          "step_embedding"):
+        checkpoints.load_checkpoint(str(tmp_path))
+
+
 def test_resume_equals_an_uninterrupted_run(tmp_path, key):
     stack, dataset, cfg = _setup(FAST, steps=4, log_every=2, checkpoint_every=2)
     straight = fit(stack, cfg, dataset, key, str(tmp_path / "straight"))
