@@ -10,8 +10,12 @@
 set -u
 PRESET=${PRESET:-paper}  # tiny (a CPU smoke test of this script): also WARM=warm3
 WARM=${WARM:-warm20}
+# SKIP="sampler_act train" (say) leaves those steps out, for a call with less device time left.
+SKIP=${SKIP:-}
 source benchmarks/device_call_setup.sh results/bench
+skipped() { [[ " $SKIP " == *" $1 "* ]]; }
 step() {  # step NAME TIMEOUT ARGS...: run_step with this script's preset and $OUT/NAME.json
+    skipped "$1" && { echo "=== $1 skipped"; return; }
     run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
 }
 step sampler_census 110 -m benchmarks.sampler --dtypes=float32 --batch_sizes=1,15 \
@@ -22,6 +26,7 @@ step sampler_no_tables 80 -m benchmarks.sampler --dtypes=float32 --batch_sizes=1
 # image; --clock-control none leaves the clocks alone), summarised by kernel name.
 echo "=== ncu_plan"
 NCU=${NCU:-$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2> /dev/null | tail -1)}
+skipped ncu_plan && NCU=""
 [ -n "$NCU" ] || echo "ncu not found: the per-kernel profile is skipped"
 [ -n "$NCU" ] && timeout 100 "$NCU" --profile-from-start off --clock-control none --csv --page raw \
     --metrics gpu__time_duration.sum python3 -m benchmarks.profile_plan --preset="$PRESET" \

@@ -328,3 +328,18 @@ def test_train_devices_flag_is_checked(parse_flags):
     parse_flags(SMALL + ["--train_devices=2"])
     with pytest.raises(ValueError, match="train_devices"):
         train.train_devices()
+
+
+def test_gpu_call_scripts_parse():
+    """The one-call GPU scripts run only on the device machine: at least keep them valid bash."""
+    import glob
+    import os
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    scripts = sorted(glob.glob(os.path.join(root, "benchmarks", "*.sh"))
+                     + glob.glob(os.path.join(root, "experiments", "datagen", "*.sh")))
+    assert len(scripts) >= 4, scripts
+    for script in scripts:
+        result = subprocess.run(["bash", "-n", script], capture_output=True, text=True)
+        assert result.returncode == 0, (script, result.stderr)
