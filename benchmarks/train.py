@@ -61,13 +61,17 @@ def bench_fused(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDatase
     (state and dataset replicated, the batch sharded)."""
     traces = common.TraceCounter()
     # The library's fused step, jitted here with a trace counter and the same donation; several
-    # steps per call are one lax.scan, as make_fused_step does off the CPU.
+    # steps per call are one lax.scan, as make_train_step does off the CPU. (A scan even of one
+    # step made the paper-size step 38x slower on the CPU: 188.6 s against 4.9 s for the three
+    # module steps one after another; XLA:CPU's backward convolutions inside a loop.)
     one_step = make_fused_step(stack, tcfg, mesh)
     if mesh is not None:
         replicated = NamedSharding(mesh, PartitionSpec())
         state, dataset = jax.device_put((state, dataset), replicated)
 
     def fused(state, data):
+        if tcfg.steps_per_call == 1:  # One step is a plain call in the library too.
+            return one_step(state, data)
         state, metrics = jax.lax.scan(lambda s, _: one_step(s, data), state, None,
                                       length=tcfg.steps_per_call)
         return state, jax.tree_util.tree_map(lambda m: m[-1], metrics)
