@@ -112,17 +112,18 @@ def make_module_update(module: Module, cfg: OptimizerConfig) -> Callable:
         return state.replace(params=params, opt_state=opt_state,
                              ema_params=_ema(state.ema_params, params, step + 1, cfg))
 
-    def skip(state: ModuleState, grads, step):
-        # A non-finite update is dropped; the first step it happened at is kept for the report.
-        first_bad = jnp.where(state.first_nonfinite_step < 0, step, state.first_nonfinite_step)
-        return state.replace(first_nonfinite_step=first_bad)
-
     def update(state: ModuleState, window: Window, key: jax.Array, step: jax.Array):
         (loss, metrics), grads = jax.value_and_grad(module.loss, has_aux=True)(
             state.params, window, key)
         finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree_utils.tree_norm(grads))
-        state = jax.lax.cond(finite, apply, skip, state, grads, step)
-        return state, {"loss": loss, **metrics}
+        # A non-finite update is dropped (and the first step it happened at kept for the
+        # report) by a select, not lax.cond: XLA's GPU conditional reads its predicate back to
+        # the host, a synchronisation in every step of every module.
+        updated = apply(state, grads, step)
+        kept = jax.tree_util.tree_map(lambda new, old: jnp.where(finite, new, old), updated, state)
+        first_bad = jnp.where(finite | (state.first_nonfinite_step >= 0),
+                              state.first_nonfinite_step, step)
+        return kept.replace(first_nonfinite_step=first_bad), {"loss": loss, **metrics}
 
     return update
 

@@ -80,12 +80,24 @@ def test_nan_in_a_batch_stops_training_naming_module_and_step(key):
     stack, dataset, cfg = _setup(FAST)
     poisoned = dataset.replace(rewards=dataset.rewards.at[:].set(jnp.nan))
     state = init_train_state(stack, cfg, key)
-    before = jax.tree_util.tree_map(np.asarray, state.modules["reward"].params)
-    state, _ = make_train_step(stack, cfg)(state, poisoned)
-    # The bad update was skipped, the others went through.
-    _assert_trees_equal(state.modules["reward"].params, before)
+    before = jax.tree_util.tree_map(np.asarray, state.modules)
+    step = make_train_step(stack, cfg)
+    state, _ = step(state, poisoned)
+    # The bad update was skipped whole (parameters, EMA, optimizer moments and count), the
+    # others went through.
+    _assert_trees_equal(state.modules["reward"].replace(first_nonfinite_step=-1),
+                        before["reward"])
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(state.modules["action"].params)[0]),
+                           jax.tree_util.tree_leaves(before["action"].params)[0])
     with pytest.raises(TrainingError, match=r"module 'reward' .* at step 0"):
         check_finite(state)
+    # The first bad step is kept; a later clean step updates the module again.
+    state, _ = step(state, poisoned)
+    assert int(state.modules["reward"].first_nonfinite_step) == 0
+    state, _ = step(state, dataset)
+    assert int(state.modules["reward"].first_nonfinite_step) == 0
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(state.modules["reward"].params)[0]),
+                           jax.tree_util.tree_leaves(before["reward"].params)[0])
 
 
 def test_checkpoint_round_trip_is_exact(tmp_path, key):
