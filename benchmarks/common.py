@@ -72,6 +72,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 flags.DEFINE_enum("preset", "tiny", sorted(PRESETS), "Size preset; every size flag overrides it.")
 flags.DEFINE_string("out", None, "Path of the JSON record to write (required).")
+flags.DEFINE_string("trace_dir", "", "Record a jax.profiler Perfetto trace of one more run here "
+                    "(profile_plan: the plan; train: a fused step per batch size, under batchB/); "
+                    "benchmarks/trace_summary.py reads it.")
 flags.DEFINE_integer("warmup", 1, "Untimed warm-up calls (the first one compiles).")
 flags.DEFINE_enum("matmul_precision", None, ["default", "high", "highest", "bfloat16",
                                              "tensorfloat32", "float32"],

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# One device-tool call (< 10 minutes) of the paper-size benchmarks still unmeasured after the
-# session of 2026-12-13 (fifth), with the GPU default conv_impl (im2col GEMMs): the plan at batch
-# 1 / 15 with the optimised HLO of the batch-1 plan and its kernel census (is the 0.48 ms per
-# denoising step kernel count x launch cost?), the same plans with the step embeddings computed
-# inside every step as in training (--step_tables=false), per-kernel times of a short plan under
-# ncu, the whole stack's act at batch 15, and the fused train step at batch 32. JSON (written after every row), logs, HLO and the ncu CSV land in $OUT (8 files at
-# most come back: tar the rest).
+# One device-tool call (< 10 minutes): issue 6's next measurements after the H100 calls of
+# 2026-12-13 (sixth session, results/bench/*_h100.*). Where the time of a denoising step goes:
+# per-kernel times and the GPU's idle share of a 5-step plan at batch 1 and 15, from jax.profiler
+# traces (ncu crashed there). The fused train step at batch 32, after its non-finite check became
+# a select, with a trace of one step. The bf16 rows of the H100 table (batch 1 / 15 / 256) and
+# float32 at batch 256. JSON (written after every row), logs and the traces land in $OUT (8 files
+# at most come back: the rest goes in raw.tar).
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_session.sh
 set -u
 PRESET=${PRESET:-paper}  # tiny (a CPU smoke test of this script): also WARM=warm3
@@ -18,27 +18,29 @@ step() {  # step NAME TIMEOUT ARGS...: run_step with this script's preset and $O
     skipped "$1" && { echo "=== $1 skipped"; return; }
     run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
 }
-step sampler_census 110 -m benchmarks.sampler --dtypes=float32 --batch_sizes=1,15 \
-    --samplers=ddpm --act_samplers= --repeats=3 --hlo_out="$OUT/plan_batch1.hlo"
-step sampler_no_tables 80 -m benchmarks.sampler --dtypes=float32 --batch_sizes=1,15 \
-    --samplers=ddpm --act_samplers= --repeats=3 --step_tables=false
-# Per-kernel times of one 5-step plan at batch 15 under Nsight Compute (ncu is on the device
-# image; --clock-control none leaves the clocks alone), summarised by kernel name.
-echo "=== ncu_plan"
-NCU=${NCU:-$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2> /dev/null | tail -1)}
-skipped ncu_plan && NCU=""
-[ -n "$NCU" ] || echo "ncu not found: the per-kernel profile is skipped"
-[ -n "$NCU" ] && timeout 100 "$NCU" --profile-from-start off --clock-control none --csv --page raw \
-    --metrics gpu__time_duration.sum python3 -m benchmarks.profile_plan --preset="$PRESET" \
-    --diffusion_steps=5 --batch_sizes=15 --samplers=ddpm --dtypes=float32 \
-    > "$OUT/ncu_plan.csv" 2> "$OUT/ncu_plan.log"
-echo "exit $?"; tail -3 "$OUT/ncu_plan.log"
-[ -n "$NCU" ] && python3 -m benchmarks.ncu_summary "$OUT/ncu_plan.csv" --steps=5 --top=20 \
-    --out="$OUT/ncu_plan.json"
-step sampler_act 120 -m benchmarks.sampler --dtypes=float32 --batch_sizes=15 --samplers="$WARM" \
-    --act_samplers="$WARM",ddpm --repeats=3
-step train 140 -m benchmarks.train --train_batch_sizes=32 --repeats=5
-# The device tool returns at most 8 files: the JSON records stay, the rest goes in one tar.
-(cd "$OUT" && tar cf raw.tar --exclude=raw.tar --exclude="*.json" --exclude=gpu.txt . \
-    && find . -maxdepth 1 -type f ! -name "*.json" ! -name gpu.txt ! -name raw.tar -delete)
+trace_plan() {  # trace_plan BATCH: a traced 5-step plan and its per-kernel summary
+    skipped "trace_plan_b$1" && { echo "=== trace_plan_b$1 skipped"; return; }
+    run_step "trace_plan_b$1" 100 -m benchmarks.profile_plan --preset="$PRESET" \
+        --diffusion_steps=5 --batch_sizes="$1" --samplers=ddpm --dtypes=float32 \
+        --trace_dir="$OUT/trace_b$1"
+    python3 -m benchmarks.trace_summary "$OUT/trace_b$1" --steps=5 --top=25 $TRACE_LINES \
+        --out="$OUT/trace_plan_b$1.json" 2>&1 | tail -28
+}
+# A CPU smoke test has no GPU streams: read the host's XLA threads there.
+TRACE_LINES=${TRACE_LINES:-}
+trace_plan 1
+trace_plan 15
+step train 220 -m benchmarks.train --train_batch_sizes=32 --repeats=3 --trace_dir="$OUT/trace_train"
+skipped train || python3 -m benchmarks.trace_summary "$OUT/trace_train/batch32" --top=25 \
+    $TRACE_LINES --out="$OUT/trace_train_b32.json" 2>&1 | tail -28
+step sampler_bf16 130 -m benchmarks.sampler --dtypes=bfloat16 --batch_sizes=1,15,256 \
+    --samplers=ddpm --act_samplers= --repeats=3
+step sampler_f32_b256 70 -m benchmarks.sampler --dtypes=float32 --batch_sizes=256 \
+    --samplers=ddpm --act_samplers= --repeats=3
+# The device tool returns at most 8 files: the JSON records stay, the rest goes in one tar
+# (the traces' Perfetto files only).
+(cd "$OUT" && tar cf raw.tar --exclude=raw.tar --exclude="*.json" --exclude=gpu.txt \
+    --exclude="*.xplane.pb" --exclude="*.trace.json.gz" . \
+    && find . -mindepth 1 -maxdepth 1 ! -name "*.json" ! -name gpu.txt ! -name raw.tar \
+        -exec rm -rf {} +)
 ls -la "$OUT"

@@ -12,6 +12,12 @@ GPU (device tool), then summarise the CSV by kernel (benchmarks/ncu_summary.py):
       --diffusion_steps=5 --batch_sizes=15 --samplers=ddpm > $OUT/ncu_plan.csv
   python3 -m benchmarks.ncu_summary $OUT/ncu_plan.csv --steps=5 --out=$OUT/ncu_plan.json
 Without ncu (CPU, a test) the profiler calls are skipped and the plan just runs.
+
+--trace_dir=DIR instead records the profiled plan with jax.profiler (CUPTI on a GPU; no ncu
+needed) as a Perfetto trace under DIR, summarised by benchmarks/trace_summary.py:
+  python3 -m benchmarks.profile_plan --preset=paper --diffusion_steps=5 --batch_sizes=15 \
+      --trace_dir=$OUT/trace
+  python3 -m benchmarks.trace_summary $OUT/trace --steps=5 --out=$OUT/trace_plan.json
 """
 
 from __future__ import annotations
@@ -20,11 +26,15 @@ import ctypes
 import ctypes.util
 import sys
 
+import contextlib
+
 import jax
-from absl import app
+from absl import app, flags
 
 from benchmarks import common, sampler
 from dstacks_jax.modules import make_module
+
+FLAGS = flags.FLAGS
 
 
 def cuda_profiler() -> tuple:
@@ -55,9 +65,13 @@ def main(argv) -> None:
     context = sampler.plan_context(cfg, batch, key, cfg.observation.diffusion.warm_start_steps > 0)
     plan = jax.jit(module.sample)
     jax.block_until_ready(plan(params, context, key))  # compile and warm up, not profiled
-    start, stop = cuda_profiler()
+    start, stop = ((lambda: 0), (lambda: 0)) if FLAGS.trace_dir else cuda_profiler()
+    trace = (jax.profiler.trace(FLAGS.trace_dir, create_perfetto_trace=True) if FLAGS.trace_dir
+             else contextlib.nullcontext())
+    profiled_key = jax.block_until_ready(jax.random.fold_in(key, 1))
     started = start()
-    jax.block_until_ready(plan(params, context, jax.random.fold_in(key, 1)))
+    with trace:
+        jax.block_until_ready(plan(params, context, profiled_key))
     stop()
     if started and jax.default_backend() == "gpu":
         print(f"WARNING: cudaProfilerStart returned error {started}: ncu may have profiled "

@@ -16,6 +16,7 @@ GPU (device tool), paper sizes:
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from typing import Any, Callable
 
@@ -83,7 +84,12 @@ def bench_fused(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDatase
         carry["state"], metrics = step(carry["state"], dataset)
         return carry["state"], metrics
 
-    return common.measure(run, repeats, warmup, traces)
+    timing = common.measure(run, repeats, warmup, traces)
+    if FLAGS.trace_dir and mesh is None:
+        trace_dir = os.path.join(FLAGS.trace_dir, f"batch{tcfg.batch_size}")
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            jax.block_until_ready(run(0))
+    return timing
 
 
 def bench_separate(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDataset,

@@ -81,10 +81,12 @@ def test_sampler_main_records_every_combination(tmp_path, parse_flags):
 def test_train_main_records_fused_and_sequential(tmp_path, parse_flags):
     out = tmp_path / "train.json"
     parse_flags(SMALL + [f"--out={out}", "--train_batch_sizes=4", "--num_episodes=4",
-                         "--episode_length=24"])
+                         "--episode_length=24", f"--trace_dir={tmp_path / 'trace'}"])
     train.main([])
     record = json.loads(out.read_text())
     _check_record(record, "train")
+    # One more fused step was traced after timing, per batch size.
+    assert list((tmp_path / "trace" / "batch4").rglob("perfetto_trace.json.gz"))
     (row,) = record["rows"]
     assert row["batch"] == 4
     for name in ("fused_ms", "fused_steps_per_s", "sequential_ms", "sequential_steps_per_s",
@@ -286,6 +288,48 @@ def test_ncu_summary_reads_both_csv_pages(tmp_path):
     with pytest.raises(ValueError, match="gpu__time_duration"):
         ncu_summary.kernel_times_us('"ID","Kernel Name","Metric Name","Metric Unit","Metric Value"\n'
                                     '"0","k","other","ns","1"\n')
+
+
+def _trace(events):
+    meta = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "pid": 1, "tid": 7, "name": "thread_name", "args": {"name": "Stream #7"}},
+            {"ph": "M", "pid": 1, "tid": 8, "name": "thread_name", "args": {"name": "XLA Ops"}},
+            {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}}]
+    return {"traceEvents": meta + events}
+
+
+def test_trace_summary_counts_stream_kernels_and_idle_time(tmp_path):
+    from benchmarks import trace_summary
+
+    kernels = [("gemm", 0.0, 4.0), ("fusion", 3.0, 2.0), ("gemm", 10.0, 4.0)]
+    events = [{"ph": "X", "pid": 1, "tid": 7, "ts": s, "dur": d, "name": n} for n, s, d in kernels]
+    events += [{"ph": "X", "pid": 1, "tid": 8, "ts": 0.0, "dur": 14.0, "name": "op"},  # derived
+               {"ph": "X", "pid": 2, "tid": 1, "ts": 0.0, "dur": 50.0, "name": "host"}]
+    found, lines = trace_summary.kernel_events(_trace(events))
+    assert found == kernels and lines == ["/device:GPU:0 / Stream #7"]
+    summary = trace_summary.summarise_trace(found, steps=2)
+    # Kernels overlap on [3, 4): busy 5 + 4 = 9 of a 14 us span.
+    assert summary["total_us"] == pytest.approx(10.0) and summary["launches_per_step"] == 1.5
+    assert (summary["span_us"], summary["busy_us"], summary["idle_us"]) == pytest.approx((14, 9, 5))
+    assert summary["kernels"][0]["kernel"] == "gemm" and summary["kernels"][0]["launches"] == 2
+    with pytest.raises(ValueError, match="processes .*/device:GPU:0"):
+        trace_summary.kernel_events(_trace(events), threads="Stream #9")
+    with pytest.raises(FileNotFoundError, match="perfetto_trace"):
+        trace_summary.find_trace(str(tmp_path))
+
+
+def test_profile_plan_writes_a_trace_the_summary_reads(parse_flags, tmp_path, capsys):
+    from benchmarks import profile_plan, trace_summary
+
+    parse_flags(SMALL + ["--samplers=ddpm", "--batch_sizes=2", f"--trace_dir={tmp_path}"])
+    profile_plan.main([])
+    out = tmp_path / "summary.json"
+    summary = trace_summary.main([str(tmp_path), "--process=/host:CPU", "--threads=tf_XLA",
+                                  f"--out={out}"])
+    # On the CPU the XLA runtime's events stand in for kernels; the sampling loop is among them.
+    assert summary["launches"] > 0 and 0 < summary["busy_us"] <= summary["span_us"]
+    assert any(k["kernel"].startswith("while") for k in summary["kernels"])
+    assert json.loads(out.read_text())["source"].endswith("perfetto_trace.json.gz")
 
 
 MULTI_DEVICE_TRAIN = '''
