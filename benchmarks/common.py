@@ -98,7 +98,7 @@ for _name, _help in [("obs_dim", "Observation dim."), ("act_dim", "Action dim.")
                      ("action_ffn", "Action transformer FFN width.")]:
     flags.DEFINE_integer(_name, None, _help)
 flags.DEFINE_string("unet_mults", None, "U-Net dim_mults, comma separated.")
-flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul"],
+flags.DEFINE_enum("conv_impl", "auto", ["auto", "xla", "matmul", "shift"],
                   "U-Net convolutions: lax convs, im2col GEMMs, or auto (see nets/conv.py).")
 flags.DEFINE_bool("step_tables", True, "Diffusion sampling computes the U-Net's level / "
                   "condition embeddings once per plan (DiffusionConfig.step_tables).")

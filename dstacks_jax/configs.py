@@ -18,7 +18,7 @@ OBSERVATION_KINDS = ("diffusion", "transformer")
 REWARD_KINDS = ("diffusion", "transformer", "mlp")
 ACTION_KINDS = ("diffusion", "transformer", "mlp")
 GOAL_KINDS = ("return", "dataset", "hindsight")
-CONV_IMPLS = ("auto", "xla", "matmul")
+CONV_IMPLS = ("auto", "xla", "matmul", "shift")
 
 
 class ConfigError(ValueError):
@@ -30,8 +30,9 @@ class UnetConfig:
     dim: int = 128
     dim_mults: tuple[int, ...] = (1, 4, 8)
     kernel_size: int = 5
-    # "xla": lax convolutions (cuDNN / Eigen); "matmul": im2col GEMMs (nets/conv.py); "auto":
-    # the measured-faster one per platform (matmul on GPU, xla elsewhere). Same parameters.
+    # "xla": lax convolutions (cuDNN / Eigen); "matmul": im2col GEMMs; "shift": one GEMM over all
+    # taps then a shifted sum (nets/conv.py); "auto": the measured-faster one per platform
+    # (matmul on GPU, xla elsewhere). Same parameters.
     conv_impl: str = "auto"
 
 

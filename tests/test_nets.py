@@ -386,14 +386,16 @@ def test_jit_and_vmap_over_leading_axis(unet_cond, encdec):
 
 @pytest.mark.parametrize("kernel_size,strides,padding", [(5, 1, "SAME"), (1, 1, "SAME"),
                                                          (3, 2, ((1, 1),)), (4, 1, "VALID")])
-def test_matmul_conv_equals_lax_conv(kernel_size, strides, padding):
+@pytest.mark.parametrize("impl", ["matmul", "shift"])
+def test_matmul_conv_equals_lax_conv(kernel_size, strides, padding, impl):
     import flax.linen as nn
-    from dstacks_jax.nets.conv import matmul_conv_general_dilated
+    from dstacks_jax.nets.conv import matmul_conv_general_dilated, shift_conv_general_dilated
 
+    custom = {"matmul": matmul_conv_general_dilated, "shift": shift_conv_general_dilated}[impl]
     x = _normal(3, (2, 12, 5))
     reference = nn.Conv(7, (kernel_size,), strides=(strides,), padding=padding)
     gemm = nn.Conv(7, (kernel_size,), strides=(strides,), padding=padding,
-                   conv_general_dilated=matmul_conv_general_dilated)
+                   conv_general_dilated=custom)
     params = reference.init(jax.random.PRNGKey(0), x)
     expected, actual = reference.apply(params, x), gemm.apply(params, x)
     assert actual.shape == expected.shape
@@ -417,9 +419,10 @@ def test_matmul_conv_transpose_equals_flax():
     np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), atol=1e-5)
 
 
-def test_unet_conv_impls_share_parameters_and_function():
+@pytest.mark.parametrize("impl", ["matmul", "shift"])
+def test_unet_conv_impls_share_parameters_and_function(impl):
     model, params, x, t, cond = _unet_setup(cond_dim=2, horizon=16, mults=(1, 2, 4))
-    gemm = model.clone(conv_impl="matmul")
+    gemm = model.clone(conv_impl=impl)
     gemm_params = jax.jit(gemm.init)(jax.random.PRNGKey(0), x, t, cond)
     same = jax.tree_util.tree_map(lambda a, b: a.shape == b.shape and bool(jnp.all(a == b)),
                                   params, gemm_params)

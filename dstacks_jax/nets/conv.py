@@ -8,8 +8,16 @@ is a plain GEMM, which runs on the TF32 tensor cores. On XLA:CPU the GEMM form m
 (U-Net dim 16 train step 1.9 s vs 0.8 s under load). So "auto" means "matmul" on GPU and "xla"
 elsewhere (TPU: not measured; lax convolutions are its native form).
 
+"shift" computes a stride-1 convolution the other way round: one GEMM of the unpadded input with
+all K taps' weights side by side ([B*L, C] x [C, K*F]), then a shifted sum of the K output
+slices. The input is never copied K times, so XLA can fuse the producer of the input (GroupNorm,
+Mish, the step projection) into the GEMM, and the shifted sum into what reads the output; on an
+H100 the im2col copies and the normalisations are separate kernels, about 5 per conv block at
+batch 1 (results/bench/SUMMARY.md, sixth session). Strided convolutions stay im2col. Not yet
+measured on a GPU.
+
 Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
-so checkpoints move between `conv_impl="xla"` and `"matmul"` unchanged.
+so checkpoints move between `conv_impl="xla"`, `"matmul"` and `"shift"` unchanged.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-CONV_IMPLS = ("xla", "matmul")
+CONV_IMPLS = ("xla", "matmul", "shift")
 
 
 def resolve_conv_impl(name: str, platform: str | None = None) -> str:
@@ -47,17 +55,21 @@ def _explicit_padding(padding: Any, kernel_size: int, stride: int, length: int) 
     return int(low), int(high)
 
 
+def _check_1d(lhs, rhs, lhs_dilation, rhs_dilation, feature_group_count) -> None:
+    if lhs.ndim != 3 or rhs.ndim != 3:
+        raise ValueError(f"matmul conv is 1-D only: lhs {lhs.shape}, rhs {rhs.shape}")
+    dilated = any(d != 1 for d in (lhs_dilation or ())) or any(d != 1 for d in (rhs_dilation or ()))
+    if dilated or feature_group_count != 1:
+        raise ValueError("matmul conv: dilation and feature groups are not supported")
+
+
 def matmul_conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequence[int],
                                 padding: Any, lhs_dilation=None, rhs_dilation=None,
                                 dimension_numbers=None, feature_group_count: int = 1,
                                 precision=None, preferred_element_type=None) -> jax.Array:
     """`lax.conv_general_dilated` for what flax's 1-D `nn.Conv` passes: lhs [B, L, C] (NWC),
     rhs [K, C, F] (WIO), no dilation, no feature groups -> [B, L_out, F]."""
-    if lhs.ndim != 3 or rhs.ndim != 3:
-        raise ValueError(f"matmul conv is 1-D only: lhs {lhs.shape}, rhs {rhs.shape}")
-    dilated = any(d != 1 for d in (lhs_dilation or ())) or any(d != 1 for d in (rhs_dilation or ()))
-    if dilated or feature_group_count != 1:
-        raise ValueError("matmul conv: dilation and feature groups are not supported")
+    _check_1d(lhs, rhs, lhs_dilation, rhs_dilation, feature_group_count)
     (stride,) = window_strides
     kernel_size, channels, features = rhs.shape
     low, high = _explicit_padding(padding, kernel_size, stride, lhs.shape[1])
@@ -72,6 +84,33 @@ def matmul_conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: 
             [padded[:, k:k + span:stride] for k in range(kernel_size)], axis=-1)
     return jnp.dot(patches, rhs.reshape(kernel_size * channels, features), precision=precision,
                    preferred_element_type=preferred_element_type)
+
+
+def shift_conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: Sequence[int],
+                               padding: Any, lhs_dilation=None, rhs_dilation=None,
+                               dimension_numbers=None, feature_group_count: int = 1,
+                               precision=None, preferred_element_type=None) -> jax.Array:
+    """Same contract as matmul_conv_general_dilated. Stride 1: y = x @ [W_0 .. W_{K-1}]
+    ([B, L, K, F]), zero-padded along L, then out[i] = sum_k y_pad[i + k, k] (module docstring);
+    other strides fall back to im2col."""
+    _check_1d(lhs, rhs, lhs_dilation, rhs_dilation, feature_group_count)
+    (stride,) = window_strides
+    kernel_size, channels, features = rhs.shape
+    if stride != 1 or kernel_size == 1:
+        return matmul_conv_general_dilated(lhs, rhs, window_strides, padding,
+                                           precision=precision,
+                                           preferred_element_type=preferred_element_type)
+    batch, length, _ = lhs.shape
+    low, high = _explicit_padding(padding, kernel_size, stride, length)
+    taps = jnp.transpose(rhs, (1, 0, 2)).reshape(channels, kernel_size * features)
+    y = jnp.dot(lhs, taps, precision=precision, preferred_element_type=preferred_element_type)
+    y = jnp.pad(y.reshape(batch, length, kernel_size, features), ((0, 0), (low, high), (0, 0),
+                                                                   (0, 0)))
+    out_length = length + low + high - kernel_size + 1
+    out = y[:, 0:out_length, 0]
+    for k in range(1, kernel_size):
+        out = out + y[:, k:k + out_length, k]
+    return out
 
 
 class MatmulConvTranspose(nn.Module):

@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import flax.linen as nn
 import flax.struct
 
-from dstacks_jax.nets.conv import CONV_IMPLS, MatmulConvTranspose, matmul_conv_general_dilated
+from dstacks_jax.nets.conv import (CONV_IMPLS, MatmulConvTranspose, matmul_conv_general_dilated,
+                                   shift_conv_general_dilated)
 from dstacks_jax.nets.embeddings import mish, sinusoidal_embedding
 
 
@@ -28,7 +29,7 @@ def conv1d(features: int, kernel_size: int, impl: str, dtype: Any, **kwargs) -> 
     """nn.Conv over [B, H, C]; impl "matmul" computes it as one GEMM (nets/conv.py says why)."""
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl: expected one of {CONV_IMPLS}, got {impl!r}")
-    custom = matmul_conv_general_dilated if impl == "matmul" else None
+    custom = {"matmul": matmul_conv_general_dilated, "shift": shift_conv_general_dilated}.get(impl)
     return nn.Conv(features, (kernel_size,), dtype=dtype, param_dtype=jnp.float32,
                    conv_general_dilated=custom, **kwargs)
 
@@ -154,8 +155,9 @@ class TemporalUnet(nn.Module):
     dim: base channels; level i has dim * dim_mults[i] channels.
     cond_dim: size of the condition vector (e.g. 1 for a scaled return); 0 = unconditional model.
     dtype: compute dtype of convs and dense layers; parameters, GroupNorm and the output are float32.
-    conv_impl: "xla" (lax convolutions: cuDNN / Eigen) or "matmul" (im2col GEMMs, nets/conv.py);
-        same parameters, same function up to float rounding.
+    conv_impl: "xla" (lax convolutions: cuDNN / Eigen), "matmul" (im2col GEMMs) or "shift" (one
+        GEMM over all taps, then a shifted sum; nets/conv.py); same parameters, same function up
+        to float rounding.
     """
 
     out_dim: int
@@ -244,7 +246,7 @@ class TemporalUnet(nn.Module):
         return StepEmbedding(self.dim, self.cond_dim, self._blocks(), self.dtype, name=name)
 
     def _upsample(self, features: int, name: str) -> nn.Module:
-        if self.conv_impl == "matmul":
+        if self.conv_impl in ("matmul", "shift"):
             return MatmulConvTranspose(features, dtype=self.dtype, name=name)
         return nn.ConvTranspose(features, (4,), strides=(2,), padding=((2, 2),), dtype=self.dtype,
                                 param_dtype=jnp.float32, name=name)
