@@ -389,9 +389,9 @@ def test_jit_and_vmap_over_leading_axis(unet_cond, encdec):
 @pytest.mark.parametrize("impl", ["matmul", "shift"])
 def test_matmul_conv_equals_lax_conv(kernel_size, strides, padding, impl):
     import flax.linen as nn
-    from dstacks_jax.nets.conv import matmul_conv_general_dilated, shift_conv_general_dilated
+    from dstacks_jax.nets.conv import GEMM_CONVS
 
-    custom = {"matmul": matmul_conv_general_dilated, "shift": shift_conv_general_dilated}[impl]
+    custom = GEMM_CONVS[impl]
     x = _normal(3, (2, 12, 5))
     reference = nn.Conv(7, (kernel_size,), strides=(strides,), padding=padding)
     gemm = nn.Conv(7, (kernel_size,), strides=(strides,), padding=padding,

@@ -229,9 +229,10 @@ GuidedFn = Callable[[jax.Array, jax.Array], jax.Array]
 
 
 def _bind_denoiser(denoise_fn: DenoiseFn | StagedDenoiser, g: "_Guide", batch: int,
-                   num_levels: int) -> GuidedFn:
-    """The denoiser output at a scalar level k for x: [B, H, C], with classifier-free guidance if
-    g.use_guidance; a StagedDenoiser's prepare runs here, once, outside the sampler's loop.
+                   levels: np.ndarray) -> GuidedFn:
+    """The denoiser output at a scalar level k (one of the static `levels`) for x: [B, H, C],
+    with classifier-free guidance if g.use_guidance; a StagedDenoiser's prepare runs here, once,
+    outside the sampler's loop, for levels 0..max(levels).
 
     Guidance is one batched forward over concat([x, x]) with use_cond = [True]*B + [False]*B, then
     out_u + w (out_c - out_u) (the same combination for eps or x0 outputs).
@@ -243,7 +244,7 @@ def _bind_denoiser(denoise_fn: DenoiseFn | StagedDenoiser, g: "_Guide", batch: i
     else:
         cond, use_cond = g.cond, jnp.full((batch,), g.cond is not None, dtype=bool)
     if isinstance(denoise_fn, StagedDenoiser):
-        tables = denoise_fn.prepare(num_levels, cond, use_cond)
+        tables = denoise_fn.prepare(int(np.max(levels)) + 1, cond, use_cond)
         forward = lambda x, k_vec: denoise_fn.apply(x, k_vec, tables)
     else:
         forward = lambda x, k_vec: denoise_fn(x, k_vec, cond, use_cond)
@@ -292,7 +293,7 @@ def _denoised(guided: GuidedFn, schedule: DiffusionSchedule, x, k, g: _Guide):
 def _ddpm_loop(denoise_fn, schedule, x, levels: np.ndarray, key, g: _Guide) -> jax.Array:
     """Ancestral DDPM steps over the descending static integer levels [N] (ending at 0), one
     scan."""
-    guided = _bind_denoiser(denoise_fn, g, x.shape[0], int(levels[0]) + 1)
+    guided = _bind_denoiser(denoise_fn, g, x.shape[0], levels)
 
     def step(x, k):
         x0, _ = _denoised(guided, schedule, x, k, g)
@@ -310,7 +311,7 @@ def _ddpm_loop(denoise_fn, schedule, x, levels: np.ndarray, key, g: _Guide) -> j
 def _ddim_loop(denoise_fn, schedule, x, levels: np.ndarray, prev_levels: np.ndarray, key,
                g: _Guide, eta) -> jax.Array:
     """DDIM steps from the static levels[i] to prev_levels[i] (-1 = clean data), one scan."""
-    guided = _bind_denoiser(denoise_fn, g, x.shape[0], int(levels.max()) + 1)
+    guided = _bind_denoiser(denoise_fn, g, x.shape[0], levels)
 
     def step(x, ks):
         k, k_prev = ks

@@ -113,6 +113,11 @@ def shift_conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: S
     return out
 
 
+# The conv_impl names computed as GEMMs, each with its `conv_general_dilated` for nn.Conv (their
+# transposed convolutions are MatmulConvTranspose).
+GEMM_CONVS = {"matmul": matmul_conv_general_dilated, "shift": shift_conv_general_dilated}
+
+
 class MatmulConvTranspose(nn.Module):
     """Flax `nn.ConvTranspose(features, (4,), strides=(2,), padding=((2, 2),))` (length L -> 2L)
     as two GEMMs, one per output parity (polyphase), with the same parameters.

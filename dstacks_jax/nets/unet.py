@@ -20,8 +20,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 import flax.struct
 
-from dstacks_jax.nets.conv import (CONV_IMPLS, MatmulConvTranspose, matmul_conv_general_dilated,
-                                   shift_conv_general_dilated)
+from dstacks_jax.nets.conv import CONV_IMPLS, GEMM_CONVS, MatmulConvTranspose
 from dstacks_jax.nets.embeddings import mish, sinusoidal_embedding
 
 
@@ -29,7 +28,7 @@ def conv1d(features: int, kernel_size: int, impl: str, dtype: Any, **kwargs) -> 
     """nn.Conv over [B, H, C]; impl "matmul" computes it as one GEMM (nets/conv.py says why)."""
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl: expected one of {CONV_IMPLS}, got {impl!r}")
-    custom = {"matmul": matmul_conv_general_dilated, "shift": shift_conv_general_dilated}.get(impl)
+    custom = GEMM_CONVS.get(impl)
     return nn.Conv(features, (kernel_size,), dtype=dtype, param_dtype=jnp.float32,
                    conv_general_dilated=custom, **kwargs)
 
@@ -83,8 +82,9 @@ class StepTables(flax.struct.PyTreeNode):
     """Every residual block's step-embedding projection, Dense(mish(concat[time, cond])), in two
     parts that add up to it: the level part (bias included) and the condition part.
 
-    time: {block name: [N, F]}, row n for level n (or for example n, on the direct path).
-    cond: {block name: [B, F]}, or None for an unconditional model.
+    time: {block name: [N, F]}, row n for level n (on the direct path: example n's whole
+        projection).
+    cond: {block name: [B, F]}, or None for an unconditional model (and on the direct path).
     """
 
     time: dict[str, jax.Array]
@@ -92,27 +92,31 @@ class StepTables(flax.struct.PyTreeNode):
 
 
 class BlockProjection(nn.Module):
-    """One block's Dense(E -> features) on mish(concat[time, cond]), applied to each part alone:
-    mish(concat[a, c]) @ W = mish(a) @ W[:len(a)] + mish(c) @ W[len(a):]. Same parameters as one
-    nn.Dense (kernel [E, features], bias).
+    """One block's Dense(E -> features) on mish(concat[time, cond]), whole or split into its two
+    parts: mish(concat[a, c]) @ W = mish(a) @ W[:len(a)] + mish(c) @ W[len(a):]. Same parameters
+    as one nn.Dense (kernel [E, features], bias).
 
-    time_act: [N, Dt], cond_act: [B, Dc] | None (already through mish) -> ([N, F], [B, F] | None).
+    time_act: [N, Dt], cond_act: [B, Dc] | None (already through mish). split: ([N, F] bias
+    included, [B, F] | None); not split (N = B, rows aligned): (the whole projection [B, F], None).
     """
 
     features: int
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, time_act: jax.Array, cond_act: jax.Array | None):
-        split = time_act.shape[-1]
-        width = split + (0 if cond_act is None else cond_act.shape[-1])
+    def __call__(self, time_act: jax.Array, cond_act: jax.Array | None, split: bool = True):
+        width = time_act.shape[-1] + (0 if cond_act is None else cond_act.shape[-1])
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (width, self.features),
                             jnp.float32).astype(self.dtype)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,),
                           jnp.float32).astype(self.dtype)
-        time = time_act.astype(self.dtype) @ kernel[:split] + bias[None, :]
-        cond = None if cond_act is None else cond_act.astype(self.dtype) @ kernel[split:]
-        return time, cond
+        if cond_act is None or not split:
+            # One GEMM over the concatenation (the per-step path: training, untabulated sampling).
+            act = time_act if cond_act is None else jnp.concatenate([time_act, cond_act], -1)
+            return act.astype(self.dtype) @ kernel + bias[None, :], None
+        at = time_act.shape[-1]
+        time = time_act.astype(self.dtype) @ kernel[:at] + bias[None, :]
+        return time, cond_act.astype(self.dtype) @ kernel[at:]
 
 
 class StepEmbedding(nn.Module):
@@ -120,7 +124,8 @@ class StepEmbedding(nn.Module):
 
     blocks: ((block name, features), ...). cond_dim = 0: unconditional.
     t: [N] levels, cond: [B, cond_dim] | None, use_cond: [B] bool | None (None = all True)
-    -> StepTables (time rows follow t, cond rows follow cond).
+    -> StepTables (time rows follow t, cond rows follow cond). split=False (N = B, one level per
+    example): each block's whole projection in `time`, `cond` None.
     """
 
     dim: int
@@ -129,7 +134,8 @@ class StepEmbedding(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, t: jax.Array, cond: jax.Array | None, use_cond: jax.Array | None):
+    def __call__(self, t: jax.Array, cond: jax.Array | None, use_cond: jax.Array | None,
+                 split: bool = True):
         dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)
         temb = sinusoidal_embedding(t, self.dim).astype(self.dtype)
         temb = dense(self.dim, "time_dense_1")(mish(dense(4 * self.dim, "time_dense_0")(temb)))
@@ -144,8 +150,8 @@ class StepEmbedding(nn.Module):
         time_act, time, conds = mish(temb), {}, {}
         for name, features in self.blocks:
             time[name], conds[name] = BlockProjection(features, self.dtype, name=name)(
-                time_act, cond_act)
-        return StepTables(time=time, cond=conds if self.cond_dim > 0 else None)
+                time_act, cond_act, split)
+        return StepTables(time=time, cond=conds if self.cond_dim > 0 and split else None)
 
 
 class TemporalUnet(nn.Module):
@@ -246,7 +252,7 @@ class TemporalUnet(nn.Module):
         return StepEmbedding(self.dim, self.cond_dim, self._blocks(), self.dtype, name=name)
 
     def _upsample(self, features: int, name: str) -> nn.Module:
-        if self.conv_impl in ("matmul", "shift"):
+        if self.conv_impl in GEMM_CONVS:
             return MatmulConvTranspose(features, dtype=self.dtype, name=name)
         return nn.ConvTranspose(features, (4,), strides=(2,), padding=((2, 2),), dtype=self.dtype,
                                 param_dtype=jnp.float32, name=name)
@@ -266,7 +272,7 @@ class TemporalUnet(nn.Module):
         use_cond = None if use_cond is None else jnp.asarray(use_cond)
         if tables is None:
             self._check_inputs(x, t, cond, use_cond)
-            tables = self.step_embedding(name="step_embedding")(t, cond, use_cond)
+            tables = self.step_embedding(name="step_embedding")(t, cond, use_cond, split=False)
             rows = None
         else:
             self._check_tables(x, t, cond, use_cond, tables)
@@ -311,7 +317,7 @@ class TemporalUnet(nn.Module):
 
 def _projection(tables: StepTables, name: str, rows: jax.Array | None) -> jax.Array:
     """Block `name`'s projection for the batch: [B, F]. rows: [B] table rows (the examples' levels)
-    or None when the time part already has one row per example."""
+    or None when `time` already holds one row per example (the direct path)."""
     time = tables.time[name] if rows is None else jnp.take(tables.time[name], rows, axis=0)
     return time if tables.cond is None else time + tables.cond[name]
 
