@@ -139,7 +139,7 @@ def check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
 
 def unet(dim: int) -> dict:
     """Temporal U-Net: the release's dim_mults (1, 4, 8) and kernel 5 (dim 128 obs, 32 others)."""
-    return dict(dim=dim, dim_mults=(1, 4, 8), kernel_size=5)
+    return dict(dim=dim, dim_mults=(1, 4, 8), kernel_size=5, conv_impl="auto")
 
 
 def diffusion(*, use_guidance: bool, guidance_weight: float = 1.0, temperature: float = 1.0,
@@ -148,7 +148,8 @@ def diffusion(*, use_guidance: bool, guidance_weight: float = 1.0, temperature: 
     return dict(num_steps=DIFFUSION_STEPS, schedule="cosine", predict_epsilon=True,
                 clip_denoised=True, cond_dropout=0.25, use_guidance=use_guidance,
                 guidance_weight=guidance_weight, temperature=temperature, sampler="ddpm",
-                ddim_steps=20, warm_start_steps=warm_start_steps, loss_discount=1.0)
+                ddim_steps=20, warm_start_steps=warm_start_steps, step_tables=True,
+                loss_discount=1.0)
 
 
 # Transformer sizes per role (REFERENCE.md): the observation GPT, the reward and action

@@ -37,11 +37,12 @@ def get_config() -> ml_collections.ConfigDict:
     # dim 32: at dim 16 one training seed in three planned through walls (seed 1 scored -6.2,
     # mean of seeds 0-2 55.1); at dim 32 seeds 0 / 1 / 2 score 101.5 / 85.8 / 129.8
     # (results/quickstart_cpu.json), at 8 instead of 15 train steps/s.
-    unet = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5)
+    unet = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5, conv_impl="auto")
     # x0-prediction trains usable plans in a few thousand steps (Diffuser's Maze2D choice).
     diffusion = dict(num_steps=20, schedule="cosine", predict_epsilon=False, clip_denoised=True,
                      cond_dropout=0.25, use_guidance=False, guidance_weight=1.0, temperature=0.5,
-                     sampler="ddpm", ddim_steps=10, warm_start_steps=4, loss_discount=1.0)
+                     sampler="ddpm", ddim_steps=10, warm_start_steps=4, step_tables=True,
+                     loss_discount=1.0)
     # No dropout: with a few thousand steps it only slows learning (action val MSE 0.176 with
     # dropout 0.1 vs 0.093 without after 2,000 steps).
     transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=128,
