@@ -309,6 +309,23 @@ def measure(run: Callable[[int], Any], repeats: int, warmup: int = 1,
                   traces_after_warmup=(traces.count - traced_before) if traces else 0)
 
 
+def measure_pipelined(run: Callable[[int], Any], calls: int, first: int = 0) -> dict[str, Any]:
+    """Seconds per call of `calls` back-to-back calls of an already warm `run` (indices from
+    `first`), waiting only after the last: what an asynchronously dispatching loop (a training
+    loop that logs now and then) gets, where the host's dispatch of a call overlaps the device's
+    work on the one before. `compiles` must be 0."""
+    if calls < 1:
+        raise ValueError(f"calls must be >= 1, got {calls}")
+    with CompileWatch() as watch:
+        start = time.perf_counter()
+        out = None
+        for i in range(first, first + calls):
+            out = run(i)
+        jax.block_until_ready(out)
+        seconds = time.perf_counter() - start
+    return {"per_call_s": seconds / calls, "calls": calls, "compiles": watch.count}
+
+
 # ---------------------------------------------------------------------------------------------
 # Hardware ceilings, costs and the floor
 

@@ -38,6 +38,9 @@ flags.DEFINE_integer("steps_per_call", None, "Fused train steps per jitted call 
 flags.DEFINE_integer("num_episodes", None, "Synthetic episodes in the dataset.")
 flags.DEFINE_integer("episode_length", None, "Steps per synthetic episode.")
 flags.DEFINE_enum("train_dtype", None, ["float32", "bfloat16"], "Compute dtype of all modules.")
+flags.DEFINE_integer("pipeline_calls", 10, "Also time this many fused calls dispatched back to "
+                     "back, waiting once at the end (as the training loop runs); 0: skip.")
+flags.DEFINE_bool("sequential", True, "Also time the three module steps one after another.")
 flags.DEFINE_string("train_devices", "1", "'1', 'all' or '1,all': 'all' adds, per batch size, "
                     "the fused step data-parallel over all devices and the module-parallel "
                     "step (each module on its own device), with their scaling over one device.")
@@ -56,10 +59,10 @@ def train_config(batch: int, steps_per_call: int) -> TrainConfig:
 
 def bench_fused(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDataset,
                 state: TrainState, repeats: int, warmup: int,
-                mesh: Mesh | None = None) -> common.Timing:
-    """Timing of one call of the fused step (`tcfg.steps_per_call` steps), state threaded
-    (a copy of `state`: the step donates its input); with `mesh`, data-parallel over it
-    (state and dataset replicated, the batch sharded)."""
+                mesh: Mesh | None = None) -> tuple[common.Timing, dict | None]:
+    """(timing of one call of the fused step (`tcfg.steps_per_call` steps), the pipelined
+    timing or None), state threaded (a copy of `state`: the step donates its input); with
+    `mesh`, data-parallel over it (state and dataset replicated, the batch sharded)."""
     traces = common.TraceCounter()
     # The library's fused step, jitted here with a trace counter and the same donation; several
     # steps per call are one lax.scan, as make_train_step does off the CPU. (A scan even of one
@@ -85,11 +88,14 @@ def bench_fused(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDatase
         return carry["state"], metrics
 
     timing = common.measure(run, repeats, warmup, traces)
+    pipelined = None
+    if FLAGS.pipeline_calls and mesh is None:
+        pipelined = common.measure_pipelined(run, FLAGS.pipeline_calls, first=warmup + repeats)
     if FLAGS.trace_dir and mesh is None:
         trace_dir = os.path.join(FLAGS.trace_dir, f"batch{tcfg.batch_size}")
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             jax.block_until_ready(run(0))
-    return timing
+    return timing, pipelined
 
 
 def bench_separate(stack: DecisionStack, tcfg: TrainConfig, dataset: WindowedDataset,
@@ -158,13 +164,19 @@ def rows_for_batch(stack: DecisionStack, dataset: WindowedDataset, batch: int, c
     tcfg = train_config(batch, steps_per_call)
     floor = step_floor(stack, tcfg, dataset, key, ceilings, common.option("train_dtype"))
     t0 = time.perf_counter()
-    fused = bench_fused(stack, tcfg, dataset, state, repeats, warmup)
+    fused, pipelined = bench_fused(stack, tcfg, dataset, state, repeats, warmup)
     fused_step_s = fused.median_s / steps_per_call
     row = dict(batch=batch, steps_per_call=steps_per_call, fused_ms=1e3 * fused_step_s,
                fused_steps_per_s=1.0 / fused_step_s, floor_ms=1e3 * floor["floor_s"],
                ratio_to_floor=fused_step_s / floor["floor_s"], floor=floor,
                fused_timing=fused.to_dict(), fused_stage_s=time.perf_counter() - t0)
+    if pipelined:
+        pipelined_step_s = pipelined["per_call_s"] / steps_per_call
+        row.update(pipelined_ms=1e3 * pipelined_step_s, pipelined_steps_per_s=1 / pipelined_step_s,
+                   pipelined_timing=pipelined)
     record(row)
+    if not FLAGS.sequential:
+        return row
     t0 = time.perf_counter()
     separate = bench_separate(stack, train_config(batch, 1), dataset, state, repeats, warmup)
     sequential_s = sum(t.median_s for t in separate.values())
@@ -202,7 +214,7 @@ def multi_device_rows(stack: DecisionStack, tcfg: TrainConfig, dataset: Windowed
     row["num_devices"] = n
     steps_per_call = tcfg.steps_per_call
     if tcfg.batch_size % n == 0:
-        data = bench_fused(stack, tcfg, dataset, state, repeats, warmup, data_mesh())
+        data, _ = bench_fused(stack, tcfg, dataset, state, repeats, warmup, data_mesh())
         row.update(data_parallel_ms=1e3 * data.median_s / steps_per_call,
                    data_parallel_timing=data.to_dict())
         row["data_parallel_scaling"] = row["fused_ms"] / row["data_parallel_ms"]
@@ -234,7 +246,8 @@ def main(argv) -> None:
     state = jax.block_until_ready(init_train_state(stack, train_config(1, 1), key))
     print(f"dataset and initial state ready after {time.perf_counter() - start:.0f} s",
           flush=True)
-    columns = ["batch", "steps_per_call", "fused_ms", "fused_steps_per_s", "observation_ms",
+    columns = ["batch", "steps_per_call", "fused_ms", "pipelined_ms", "fused_steps_per_s",
+               "observation_ms",
                "reward_ms", "action_ms", "sequential_ms", "speedup", "floor_ms", "ratio_to_floor"]
     if measures_all_devices():
         columns += ["num_devices", "data_parallel_ms", "data_parallel_scaling",
@@ -253,10 +266,11 @@ def main(argv) -> None:
     print("\nTrain step (ms per step; sequential = the three module steps one after another)")
     print(common.format_table(rows, columns))
     timings = [r["fused_timing"] for r in rows] + [
-        t for r in rows for t in r["separate_timing"].values()] + [
+        t for r in rows for t in r.get("separate_timing", {}).values()] + [
         r[k] for r in rows for k in ("data_parallel_timing", "module_parallel_timing") if k in r]
     recompiled = sum(1 for t in timings
-                     if t["compiles_after_warmup"] or t["traces_after_warmup"])
+                     if t["compiles_after_warmup"] or t["traces_after_warmup"]) + sum(
+        1 for r in rows if r.get("pipelined_timing", {}).get("compiles"))
     if recompiled:
         print(f"WARNING: {recompiled} measurement(s) recompiled after warm-up")
     write_record(cfg, dataset, precision, ceilings, rows, recompiled)

@@ -26,10 +26,12 @@ from dstacks_jax.data.normalizers import (DataNormalizers, data_normalizers_from
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.train import TrainState, init_train_state
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 # Why each older format cannot be read: retrain, or load with the library version that wrote it.
 OLD_FORMATS = {1: "format 1 kept each U-Net residual block's step projection in the block; "
-                  "format 2 (2026-12-13) keeps all of them under the U-Net's step_embedding"}
+                  "format 2 (2026-12-13) keeps all of them under the U-Net's step_embedding",
+               2: "format 2 kept Adam's moments per parameter leaf; format 3 (2026-12-13) "
+                  "keeps them as one flat vector per module"}
 ITEMS = ("state", "normalizers", "meta")
 
 

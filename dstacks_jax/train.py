@@ -12,6 +12,11 @@ the single-device fused step (tests check this).
 
 A non-finite loss or gradient leaves that module's state untouched and records the first step at
 which it happened; `fit` stops with a message naming the module and the step.
+
+Adam runs on one flat vector per module (the gradient leaves concatenated; the moments stored
+flat): its update, the finiteness check and the global norm are then a few large kernels instead
+of several per parameter leaf (a U-Net has ~150 leaves; on an H100 the per-leaf form cost about
+1,400 small kernels per fused step). Parameters and EMA copies stay trees.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dstacks_jax.configs import OptimizerConfig, TrainConfig, validate_train
@@ -39,7 +45,7 @@ class TrainingError(RuntimeError):
 class ModuleState:
     params: Any
     ema_params: Any
-    opt_state: Any
+    opt_state: Any  # the optimizer's state over the flat parameter vector (`ravel_pytree` order)
     first_nonfinite_step: jax.Array  # int32, -1 while every update so far was finite
 
 
@@ -62,6 +68,8 @@ def learning_rate_schedule(cfg: OptimizerConfig) -> float | optax.Schedule:
 
 
 def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
+    """Adam (after optional global-norm clipping); the train step applies it to the flat vector
+    of a module's parameters."""
     adam = optax.adam(learning_rate_schedule(cfg), eps=cfg.adam_eps)
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adam) if cfg.grad_clip > 0 else adam
 
@@ -80,7 +88,8 @@ def _init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) ->
         optimizer = make_optimizer(getattr(cfg, role))
         # A copy, not an alias: the train step donates its input buffers.
         ema = jax.tree_util.tree_map(jnp.copy, p)
-        modules[role] = ModuleState(params=p, ema_params=ema, opt_state=optimizer.init(p),
+        modules[role] = ModuleState(params=p, ema_params=ema,
+                                    opt_state=optimizer.init(ravel_pytree(p)[0]),
                                     first_nonfinite_step=jnp.full((), -1, jnp.int32))
     return TrainState(step=jnp.zeros((), jnp.int32), rng=rng, modules=modules)
 
@@ -106,20 +115,18 @@ def make_module_update(module: Module, cfg: OptimizerConfig) -> Callable:
     """update(module_state, window, key, step) -> (module_state, metrics) for one module."""
     optimizer = make_optimizer(cfg)
 
-    def apply(state: ModuleState, grads, step):
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        return state.replace(params=params, opt_state=opt_state,
-                             ema_params=_ema(state.ema_params, params, step + 1, cfg))
-
     def update(state: ModuleState, window: Window, key: jax.Array, step: jax.Array):
         (loss, metrics), grads = jax.value_and_grad(module.loss, has_aux=True)(
             state.params, window, key)
-        finite = jnp.isfinite(loss) & jnp.isfinite(optax.tree_utils.tree_norm(grads))
+        flat_grads, unravel = ravel_pytree(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(jnp.vdot(flat_grads, flat_grads))
+        flat_updates, opt_state = optimizer.update(flat_grads, state.opt_state)
+        params = optax.apply_updates(state.params, unravel(flat_updates))
+        updated = state.replace(params=params, opt_state=opt_state,
+                                ema_params=_ema(state.ema_params, params, step + 1, cfg))
         # A non-finite update is dropped (and the first step it happened at kept for the
         # report) by a select, not lax.cond: XLA's GPU conditional reads its predicate back to
         # the host, a synchronisation in every step of every module.
-        updated = apply(state, grads, step)
         kept = jax.tree_util.tree_map(lambda new, old: jnp.where(finite, new, old), updated, state)
         first_bad = jnp.where(finite | (state.first_nonfinite_step >= 0),
                               state.first_nonfinite_step, step)

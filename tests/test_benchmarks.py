@@ -91,8 +91,10 @@ def test_train_main_records_fused_and_sequential(tmp_path, parse_flags):
     assert row["batch"] == 4
     for name in ("fused_ms", "fused_steps_per_s", "sequential_ms", "sequential_steps_per_s",
                  "speedup", "floor_ms", "ratio_to_floor", "observation_ms", "reward_ms",
-                 "action_ms"):
+                 "action_ms", "pipelined_ms", "pipelined_steps_per_s"):
         _positive_finite(row[name], name)
+    assert row["pipelined_timing"] == dict(per_call_s=pytest.approx(row["pipelined_ms"] / 1e3),
+                                           calls=10, compiles=0)
     assert row["sequential_ms"] == pytest.approx(
         row["observation_ms"] + row["reward_ms"] + row["action_ms"])
     _positive_finite(row["floor"]["step_flops"], "step flops")
@@ -366,6 +368,33 @@ def test_train_benchmark_on_several_devices(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     script = MULTI_DEVICE_TRAIN.format(root=root, out=str(tmp_path / "train.json"))
     run_python_script(script, "MULTI DEVICE TRAIN OK")
+
+
+def test_train_main_without_the_sequential_baseline(tmp_path, parse_flags):
+    out = tmp_path / "train.json"
+    parse_flags(SMALL + [f"--out={out}", "--train_batch_sizes=4", "--num_episodes=4",
+                         "--episode_length=24", "--nosequential", "--pipeline_calls=0"])
+    train.main([])
+    (row,) = json.loads(out.read_text())["rows"]
+    _positive_finite(row["fused_ms"], "fused_ms")
+    assert "sequential_ms" not in row and "pipelined_ms" not in row
+
+
+def test_pipelined_timing_waits_for_the_last_call():
+    import time
+
+    calls = []
+
+    def run(i):
+        calls.append(i)
+        return jnp.ones(3) * i
+
+    timing = common.measure_pipelined(run, calls=4, first=2)
+    assert calls == [2, 3, 4, 5] and timing["calls"] == 4 and timing["per_call_s"] > 0
+    slow = common.measure_pipelined(lambda i: time.sleep(0.01), calls=3)
+    assert slow["per_call_s"] >= 0.01
+    with pytest.raises(ValueError, match="calls"):
+        common.measure_pipelined(run, calls=0)
 
 
 def test_train_devices_flag_is_checked(parse_flags):

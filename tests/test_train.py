@@ -5,6 +5,7 @@ import json
 import os
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -47,6 +48,41 @@ def test_fused_step_equals_separate_module_steps(key):
     for role in steps:
         _assert_trees_equal(state.modules[role].params, separate[role].params, atol=1e-6)
         _assert_trees_equal(state.modules[role].opt_state, separate[role].opt_state, atol=1e-6)
+
+
+def test_flat_adam_equals_optax_adam_on_the_parameter_tree(key):
+    """The module update runs Adam on the flat parameter vector: three steps of it must move
+    every leaf as optax's Adam (and global-norm clipping) applied leaf by leaf does."""
+    import optax
+
+    from dstacks_jax.configs import OptimizerConfig
+    from dstacks_jax.data.windows import sample_batch
+    from dstacks_jax.train import (ModuleState, make_module_update, make_optimizer,
+                                   window_from_batch)
+
+    stack, dataset, cfg = _setup(FAST)
+    module = stack.modules["action"]
+    opt_cfg = OptimizerConfig(learning_rate=1e-2, grad_clip=0.5, ema_start=0)
+    params = stack.init_params(key)["action"]
+    window = window_from_batch(sample_batch(dataset, key, 8),
+                               stack.config.goal_kind).truncate(stack.config.window_length)
+    flat_state = ModuleState(params=params, ema_params=params,
+                             opt_state=make_optimizer(opt_cfg).init(
+                                 jax.flatten_util.ravel_pytree(params)[0]),
+                             first_nonfinite_step=jnp.int32(-1))
+    tree_opt = optax.chain(optax.clip_by_global_norm(0.5), optax.adam(1e-2, eps=opt_cfg.adam_eps))
+    tree_params, tree_opt_state = params, tree_opt.init(params)
+    update = jax.jit(make_module_update(module, opt_cfg))
+    for i in range(3):
+        step_key = jax.random.fold_in(key, i)
+        flat_state, _ = update(flat_state, window, step_key, jnp.int32(i))
+        grads = jax.grad(lambda p: module.loss(p, window, step_key)[0])(tree_params)
+        updates, tree_opt_state = tree_opt.update(grads, tree_opt_state, tree_params)
+        tree_params = optax.apply_updates(tree_params, updates)
+    moved = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
+        jax.tree_util.tree_leaves(tree_params), jax.tree_util.tree_leaves(params)))
+    assert moved > 1e-3  # three steps at lr 1e-2 move the weights: the comparison means something
+    _assert_trees_equal(flat_state.params, tree_params, atol=1e-6)
 
 
 def test_losses_fall_on_a_tiny_problem(key):
@@ -116,13 +152,14 @@ def test_checkpoint_round_trip_is_exact(tmp_path, key):
     assert restored_stack.normalizers.reward_scale == stack.normalizers.reward_scale
 
 
-def test_checkpoint_of_an_older_format_is_refused(tmp_path, key, monkeypatch):
+@pytest.mark.parametrize("old_format, reason", [(1, "step_embedding"), (2, "flat vector")])
+def test_checkpoint_of_an_older_format_is_refused(tmp_path, key, monkeypatch, old_format, reason):
     stack, dataset, cfg = _setup(FAST)
-    monkeypatch.setattr(checkpoints, "FORMAT_VERSION", 1)
+    monkeypatch.setattr(checkpoints, "FORMAT_VERSION", old_format)
     checkpoints.save_checkpoint(str(tmp_path), init_train_state(stack, cfg, key), stack, cfg)
     monkeypatch.undo()
-    with pytest.raises(checkpoints.CheckpointError, match="format 1 .* supported format 2: .*"
-                                                          "step_embedding"):
+    with pytest.raises(checkpoints.CheckpointError,
+                       match=f"format {old_format} .* supported format 3: .*{reason}"):
         checkpoints.load_checkpoint(str(tmp_path))
 
 
