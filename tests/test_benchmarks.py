@@ -416,3 +416,47 @@ def test_gpu_call_scripts_parse():
     for script in scripts:
         result = subprocess.run(["bash", "-n", script], capture_output=True, text=True)
         assert result.returncode == 0, (script, result.stderr)
+
+
+KERNEL_SCOPES_HLO = '''HloModule jit_fused
+
+%fused_reduce.4 (param_0: f32[8,128]) -> f32[128] {
+  %param_0 = f32[8,128]{1,0} parameter(0)
+  %mul.1 = f32[8,128]{1,0} multiply(%param_0, %param_0), metadata={op_name="jit(fused)/transpose(jvp(EncoderDecoderTransformer))/TransformerBlock_5/LayerNorm_0/mul"}
+  ROOT %reduce.2 = f32[128]{0} reduce(%mul.1), metadata={op_name="jit(fused)/transpose(jvp(EncoderDecoderTransformer))/TransformerBlock_5/LayerNorm_0/reduce_sum"}
+}
+
+%fused_add (param_0: f32[8,128]) -> f32[8,128] {
+  %param_0 = f32[8,128]{1,0} parameter(0)
+  ROOT %add.3 = f32[8,128]{1,0} add(%param_0, %param_0), metadata={op_name="jit(fused)/jvp(TemporalUnet)/down_0_res_0/add"}
+}
+
+ENTRY %main (p: f32[8,128]) -> f32[128] {
+  %p = f32[8,128]{1,0} parameter(0)
+  %loop_add_fusion = f32[8,128]{1,0} fusion(%p), kind=kLoop, calls=%fused_add
+  ROOT %input_reduce_fusion.4 = f32[128]{0} fusion(%loop_add_fusion), kind=kInput, calls=%fused_reduce.4
+}
+'''
+
+
+def test_kernel_scopes_attributes_fusions_to_model_scopes(tmp_path):
+    from benchmarks import kernel_scopes
+
+    summary = {"steps": 2, "us_per_step": 30.0, "kernels": [
+        {"kernel": "input_reduce_fusion_4", "launches": 4, "total_us": 20.0},
+        {"kernel": "loop_add_fusion", "launches": 2, "total_us": 8.0},
+        {"kernel": "sm90_xmma_gemm_f32f32_tf32f32", "launches": 2, "total_us": 12.0},
+        {"kernel": "memcpy32_post", "launches": 2, "total_us": 2.0}]}
+    (tmp_path / "hlo.txt").write_text(KERNEL_SCOPES_HLO)
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    result = kernel_scopes.main([str(tmp_path / "hlo.txt"), str(tmp_path / "summary.json"),
+                                 f"--out={tmp_path / 'scopes.json'}"])
+    assert result["scopes"] == {
+        "transformer": {"us_per_step": 10.0, "launches_per_step": 2.0},
+        "unet": {"us_per_step": 4.0, "launches_per_step": 1.0},
+        "library gemm": {"us_per_step": 6.0, "launches_per_step": 1.0},
+        "not in the HLO": {"us_per_step": 1.0, "launches_per_step": 1.0}}
+    assert result["transformer_parts"] == {"LayerNorm": {"us_per_step": 10.0,
+                                                         "launches_per_step": 2.0}}
+    assert result["listed_us_per_step"] == 21.0
+    assert json.loads((tmp_path / "scopes.json").read_text())["scopes"] == result["scopes"]

@@ -447,3 +447,44 @@ def test_auto_conv_impl_is_the_gemm_form_on_gpu_only():
     assert resolve_conv_impl("xla", platform="gpu") == "xla"  # an explicit choice is kept
     with pytest.raises(ValueError, match="conv_impl"):
         resolve_conv_impl("fft")
+
+
+@pytest.mark.parametrize("shape", [(3, 7, 16), (5, 16), (2, 3, 4, 8)])
+def test_layer_norm_equals_flax_with_its_gradients(shape):
+    """Our LayerNorm (hand-written backward, two-stage scale / bias reductions) must give flax's
+    outputs and gradients for x, scale and bias, from the same parameters."""
+    import flax.linen as nn
+
+    from dstacks_jax.nets.layer_norm import LayerNorm
+
+    kx, kp, kg = jax.random.split(jax.random.PRNGKey(3), 3)
+    x = 3.0 + 2.0 * jax.random.normal(kx, shape)
+    ours, theirs = LayerNorm(), nn.LayerNorm()
+    params = theirs.init(kp, x)
+    assert jax.tree_util.tree_structure(ours.init(kp, x)) == jax.tree_util.tree_structure(params)
+    # Non-trivial scale and bias, so their gradients and their effect are both tested.
+    params = jax.tree_util.tree_map(
+        lambda p: p + 0.5 * jax.random.normal(kg, p.shape), params)
+    weights = jax.random.normal(kg, shape)
+
+    def loss(model, params, x):
+        return jnp.sum(weights * jnp.sin(model.apply(params, x)))
+
+    np.testing.assert_allclose(ours.apply(params, x), theirs.apply(params, x), atol=1e-5)
+    ours_grads = jax.grad(lambda p, x: loss(ours, p, x), argnums=(0, 1))(params, x)
+    theirs_grads = jax.grad(lambda p, x: loss(theirs, p, x), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree_util.tree_leaves(ours_grads), jax.tree_util.tree_leaves(theirs_grads)):
+        assert float(jnp.max(jnp.abs(b))) > 1e-2  # a gradient that means something
+        np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-4)
+
+
+def test_layer_norm_output_dtype_and_jit():
+    from dstacks_jax.nets.layer_norm import LayerNorm
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 8), jnp.bfloat16)
+    model = LayerNorm(dtype=jnp.bfloat16)
+    params = model.init(jax.random.PRNGKey(1), x)
+    y = jax.jit(model.apply)(params, x)
+    assert y.dtype == jnp.bfloat16 and y.shape == x.shape
+    grads = jax.grad(lambda p: jnp.sum(model.apply(p, x).astype(jnp.float32)))(params)
+    assert all(g.dtype == jnp.float32 for g in jax.tree_util.tree_leaves(grads))

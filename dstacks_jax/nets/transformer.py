@@ -3,7 +3,8 @@
 
 Conventions shared by both: learned positional embeddings, GELU feed-forward, dropout on the
 embeddings, attention weights and residual branches, active only when deterministic=False (the
-caller then passes rngs={'dropout': key} to apply). The residual stream is kept in float32; `dtype`
+caller then passes rngs={'dropout': key} to apply). LayerNorms are nets/layer_norm.py's (flax's
+parameters and function, a faster backward pass on GPU). The residual stream is kept in float32; `dtype`
 is the compute dtype of the dense and attention layers; the output head runs in float32.
 """
 
@@ -12,6 +13,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+
+from dstacks_jax.nets.layer_norm import LayerNorm
 
 
 def _check_heads(name: str, hidden: int, num_heads: int) -> None:
@@ -81,7 +84,7 @@ class TransformerBlock(nn.Module):
     def __call__(self, x: jax.Array, self_mask: jax.Array | None, memory: jax.Array | None,
                  deterministic: bool) -> jax.Array:
         drop = lambda h: nn.Dropout(self.dropout)(h, deterministic=deterministic).astype(jnp.float32)
-        norm = lambda h: nn.LayerNorm(dtype=self.dtype, param_dtype=jnp.float32)(h)
+        norm = lambda h: LayerNorm(dtype=self.dtype, param_dtype=jnp.float32)(h)
         attn = lambda: Attention(self.hidden, self.num_heads, self.dropout, self.dtype)
 
         h = norm(x)
@@ -115,7 +118,7 @@ class _TokenEmbed(nn.Module):
 
 def _head(out_dim: int, x: jax.Array) -> jax.Array:
     """Final LayerNorm + Dense(out_dim), both float32 (call inside a compact method)."""
-    x = nn.LayerNorm(dtype=jnp.float32, param_dtype=jnp.float32)(x)
+    x = LayerNorm(dtype=jnp.float32, param_dtype=jnp.float32)(x)
     return nn.Dense(out_dim, dtype=jnp.float32, param_dtype=jnp.float32)(x)
 
 
@@ -198,7 +201,7 @@ class EncoderDecoderTransformer(nn.Module):
                              name="encoder_embed")(encoder_tokens, deterministic)
         for _ in range(self.num_encoder_layers):
             memory = block(False)(memory, None, None, deterministic)
-        memory = nn.LayerNorm(dtype=jnp.float32, param_dtype=jnp.float32, name="encoder_norm")(memory)
+        memory = LayerNorm(dtype=jnp.float32, param_dtype=jnp.float32, name="encoder_norm")(memory)
 
         h = _TokenEmbed(self.hidden, self.max_len, self.dropout, self.dtype,
                         name="decoder_embed")(decoder_tokens, deterministic)

@@ -1,0 +1,85 @@
+"""LayerNorm over the last axis with a hand-written backward pass, a drop-in for flax's.
+
+Why: in the fused train step on an H100 (paper size, batch 32) XLA fused each transformer
+LayerNorm's backward into one kernel that also reduces the scale and bias gradients over all
+B x L rows. A reduction that keeps only 64-128 columns runs on a handful of thread blocks: those
+kernels took 60-175 us each, 2.26 ms of the step's 12.8 ms of kernel time, for ~1 MB tensors.
+Here the backward reduces over the sequence axis first (B x C partial sums, enough blocks to fill
+the card) and then over the batch; the optimisation barrier between the two keeps XLA from
+merging them back into one reduction. The LayerNorm kernels then took 0.53 ms per step (on an
+H200: the same-card comparison did not fit the device time; results/bench/SUMMARY.md, seventh
+session).
+
+Same parameters as `flax.linen.LayerNorm` (names "scale" and "bias", shapes [C], ones / zeros,
+epsilon 1e-6), so checkpoints are unchanged. Statistics and the affine map run in float32; the
+output is cast to `dtype`. The variance is the two-pass mean((x - mean)^2).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def _sum_rows(x: jax.Array) -> jax.Array:
+    """[..., L, C] -> [C]: over L first (a partial sum per leading index), then the rest."""
+    if x.ndim < 3:
+        return jnp.sum(x.reshape(-1, x.shape[-1]), axis=0)
+    partial_sums = jnp.sum(x, axis=-2)  # [..., C]
+    partial_sums = jax.lax.optimization_barrier(partial_sums)
+    return jnp.sum(partial_sums.reshape(-1, x.shape[-1]), axis=0)
+
+
+def _expand(vector: jax.Array, ndim: int) -> jax.Array:
+    """[C] -> [1, ..., 1, C] (explicit: the tests forbid implicit rank promotion)."""
+    return vector.reshape((1,) * (ndim - 1) + vector.shape)
+
+
+def _normalize(x: jax.Array, epsilon: float) -> tuple[jax.Array, jax.Array]:
+    centred = x - jnp.mean(x, axis=-1, keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.mean(jnp.square(centred), axis=-1, keepdims=True) + epsilon)
+    return centred * rstd, rstd
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3,))
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float) -> jax.Array:
+    """(x - mean) / sqrt(var + epsilon) * scale + bias over the last axis; all float32."""
+    normalized, _ = _normalize(x, epsilon)
+    return normalized * _expand(scale, x.ndim) + _expand(bias, x.ndim)
+
+
+def _layer_norm_fwd(x, scale, bias, epsilon):
+    normalized, rstd = _normalize(x, epsilon)
+    return (normalized * _expand(scale, x.ndim) + _expand(bias, x.ndim),
+            (normalized, rstd, scale))
+
+
+def _layer_norm_bwd(epsilon, residuals, grad_out):
+    normalized, rstd, scale = residuals
+    grad_normalized = grad_out * _expand(scale, grad_out.ndim)
+    grad_x = rstd * (grad_normalized - jnp.mean(grad_normalized, axis=-1, keepdims=True)
+                     - normalized * jnp.mean(grad_normalized * normalized, axis=-1, keepdims=True))
+    return grad_x, _sum_rows(grad_out * normalized), _sum_rows(grad_out)
+
+
+layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+class LayerNorm(nn.Module):
+    """`flax.linen.LayerNorm()` with the backward pass above; x: [..., C] -> [..., C] in `dtype`."""
+
+    epsilon: float = 1e-6
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        features = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (features,), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros, (features,), self.param_dtype)
+        return layer_norm(x.astype(jnp.float32), scale.astype(jnp.float32),
+                          bias.astype(jnp.float32), self.epsilon).astype(self.dtype)
