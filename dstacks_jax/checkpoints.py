@@ -18,20 +18,22 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.flatten_util import ravel_pytree
 
 import dstacks_jax
 from dstacks_jax.configs import StackConfig, TrainConfig, from_dict, to_dict
 from dstacks_jax.data.normalizers import (DataNormalizers, data_normalizers_from_dict,
                                           data_normalizers_to_dict)
 from dstacks_jax.stack import DecisionStack
-from dstacks_jax.train import TrainState, init_train_state
+from dstacks_jax.train import TrainState, init_train_state, make_optimizer
 
 FORMAT_VERSION = 3
 # Why each older format cannot be read: retrain, or load with the library version that wrote it.
 OLD_FORMATS = {1: "format 1 kept each U-Net residual block's step projection in the block; "
-                  "format 2 (2026-12-13) keeps all of them under the U-Net's step_embedding",
-               2: "format 2 kept Adam's moments per parameter leaf; format 3 (2026-12-13) "
-                  "keeps them as one flat vector per module"}
+                  "format 2 (2026-12-13) keeps all of them under the U-Net's step_embedding"}
+# Older formats that are read and converted on load: format 2 kept Adam's moments per parameter
+# leaf, format 3 keeps them as one flat vector per module (ravel_pytree order).
+CONVERTED_FORMATS = (2,)
 ITEMS = ("state", "normalizers", "meta")
 
 
@@ -85,7 +87,7 @@ def read_meta(directory: str, step: int | None = None) -> tuple[int, dict]:
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     manager.close()
     found = meta.get("format_version")
-    if found != FORMAT_VERSION:
+    if found != FORMAT_VERSION and found not in CONVERTED_FORMATS:
         why = OLD_FORMATS.get(found, "")
         raise CheckpointError(f"{directory}: checkpoint format {found} (written by dstacks_jax "
                               f"{meta.get('library_version')}) is not the supported format "
@@ -115,15 +117,42 @@ def load_checkpoint(directory: str, step: int | None = None
     stack = DecisionStack(stack_config, normalizers)
     abstract = jax.eval_shape(lambda k: init_train_state(stack, train_config, k),
                               jax.random.PRNGKey(0))
+    per_leaf = meta["format_version"] == 2
+    stored = _with_per_leaf_moments(abstract, train_config) if per_leaf else abstract
     try:
         state = manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract)))["state"]
+            state=ocp.args.StandardRestore(stored)))["state"]
     except (ValueError, KeyError) as e:
         raise CheckpointError(f"{directory} step {step}: stored arrays do not match the stack "
                               f"its config describes: {e}") from e
     finally:
         manager.close()
+    if per_leaf:
+        state = _flatten_moments(state, abstract)
     return stack, state, train_config, meta
+
+
+def _with_per_leaf_moments(abstract: TrainState, train_config: TrainConfig) -> TrainState:
+    """`abstract` with each module's optimizer state as format 2 stored it: over the tree."""
+    modules = {role: m.replace(opt_state=jax.eval_shape(
+        make_optimizer(getattr(train_config, role)).init, m.params))
+        for role, m in abstract.modules.items()}
+    return abstract.replace(modules=modules)
+
+
+def _flatten_moments(state: TrainState, abstract: TrainState) -> TrainState:
+    """Format 2 -> 3: every per-leaf moment tree raveled into the flat vector that the flat
+    optimizer state (`abstract`) has in its place; counters are kept."""
+    modules = {}
+    for role, module in state.modules.items():
+        flat = abstract.modules[role].opt_state
+        # The flat state's structure is a prefix of the per-leaf one: a 1-D leaf there stands
+        # for a whole moment tree here.
+        opt_state = jax.tree_util.tree_map(
+            lambda slot, stored: ravel_pytree(stored)[0] if len(slot.shape) == 1 else stored,
+            flat, module.opt_state)
+        modules[role] = module.replace(opt_state=opt_state)
+    return state.replace(modules=modules)
 
 
 def _normalizers_from(arrays: dict, meta: dict) -> DataNormalizers:

@@ -152,7 +152,7 @@ def test_checkpoint_round_trip_is_exact(tmp_path, key):
     assert restored_stack.normalizers.reward_scale == stack.normalizers.reward_scale
 
 
-@pytest.mark.parametrize("old_format, reason", [(1, "step_embedding"), (2, "flat vector")])
+@pytest.mark.parametrize("old_format, reason", [(1, "step_embedding")])
 def test_checkpoint_of_an_older_format_is_refused(tmp_path, key, monkeypatch, old_format, reason):
     stack, dataset, cfg = _setup(FAST)
     monkeypatch.setattr(checkpoints, "FORMAT_VERSION", old_format)
@@ -161,6 +161,30 @@ def test_checkpoint_of_an_older_format_is_refused(tmp_path, key, monkeypatch, ol
     with pytest.raises(checkpoints.CheckpointError,
                        match=f"format {old_format} .* supported format 3: .*{reason}"):
         checkpoints.load_checkpoint(str(tmp_path))
+
+
+def test_format_2_checkpoint_is_converted_to_flat_moments(tmp_path, key, monkeypatch):
+    """Format 2 stored Adam's moments per parameter leaf: loading ravels them into format 3's
+    flat vectors, so training resumes exactly where it stopped."""
+    stack, dataset, cfg = _setup(FAST)
+    step = make_train_step(stack, cfg)
+    state, _ = step(init_train_state(stack, cfg, key), dataset)
+    state, _ = step(state, dataset)
+    per_leaf_modules = {}
+    for role, module in state.modules.items():
+        _, unravel = jax.flatten_util.ravel_pytree(module.params)
+        per_leaf_modules[role] = module.replace(opt_state=jax.tree_util.tree_map(
+            lambda leaf: unravel(leaf) if leaf.ndim == 1 else leaf, module.opt_state))
+    assert len(jax.tree_util.tree_leaves(per_leaf_modules["action"].opt_state)) > 3
+    monkeypatch.setattr(checkpoints, "FORMAT_VERSION", 2)
+    checkpoints.save_checkpoint(str(tmp_path), state.replace(modules=per_leaf_modules), stack, cfg)
+    monkeypatch.undo()
+    _, restored, _, meta = checkpoints.load_checkpoint(str(tmp_path))
+    assert meta["format_version"] == 2
+    _assert_trees_equal(restored, state)
+    resumed, _ = step(restored, dataset)
+    continued, _ = step(jax.tree_util.tree_map(jnp.copy, state), dataset)
+    _assert_trees_equal(resumed, continued)
 
 
 def test_resume_equals_an_uninterrupted_run(tmp_path, key):
