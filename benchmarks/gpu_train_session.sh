@@ -7,6 +7,10 @@
 #   train_new:       this tree at batches $BATCHES (default 32,128,256), a jax.profiler trace of
 #                    one call (10 steps) per batch and the optimised HLO of the step (the trace's
 #                    kernel names are its fusions)
+#   train_flags:     with FLAGS_VARIANT set, this tree at batch 32 again under those extra XLA
+#                    flags (e.g. FLAGS_VARIANT="--xla_gpu_enable_command_buffer=" to launch kernels
+#                    one by one instead of CUDA graphs: the H200 trace had the GPU idle 2.1 ms per
+#                    step inside the 10-step scan)
 # Each row is written to the JSON as it finishes, so a time-limited step keeps what it measured.
 # (The call of commit 30632c8 ran this script's earlier form: flat vs per-leaf Adam, one step
 # per call, then 10.)
@@ -28,6 +32,10 @@ fi
 XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$OUT/hlo --xla_dump_hlo_as_text --xla_dump_hlo_module_re=jit_fused" \
     run_step train_new ${NEW_LIMIT:-330} "${COMMON[@]}" --train_batch_sizes="$BATCHES" \
     --trace_dir="$OUT/trace_train" --out="$OUT/train_new.json"
+if [[ -n "${FLAGS_VARIANT:-}" ]]; then
+    XLA_FLAGS="${XLA_FLAGS:-} $FLAGS_VARIANT" run_step train_flags ${FLAGS_LIMIT:-200} "${COMMON[@]}" \
+        --train_batch_sizes=32 --out="$OUT/train_flags.json"
+fi
 python3 -m benchmarks.trace_summary "$OUT/trace_train/batch32" --steps=10 --top=40 ${TRACE_LINES:-} \
     --out="$OUT/trace_train_new_b32.json" 2>&1 | tail -12
 # At most 8 files come back: the JSON records stay, logs and the optimised HLO go in one tar.
