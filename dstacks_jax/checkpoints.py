@@ -31,9 +31,9 @@ FORMAT_VERSION = 3
 # Why each older format cannot be read: retrain, or load with the library version that wrote it.
 OLD_FORMATS = {1: "format 1 kept each U-Net residual block's step projection in the block; "
                   "format 2 (2026-12-13) keeps all of them under the U-Net's step_embedding"}
-# Older formats that are read and converted on load: format 2 kept Adam's moments per parameter
+# An older format that is read and converted on load: format 2 kept Adam's moments per parameter
 # leaf, format 3 keeps them as one flat vector per module (ravel_pytree order).
-CONVERTED_FORMATS = (2,)
+PER_LEAF_MOMENTS_FORMAT = 2
 ITEMS = ("state", "normalizers", "meta")
 
 
@@ -87,7 +87,7 @@ def read_meta(directory: str, step: int | None = None) -> tuple[int, dict]:
     meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     manager.close()
     found = meta.get("format_version")
-    if found != FORMAT_VERSION and found not in CONVERTED_FORMATS:
+    if found not in (FORMAT_VERSION, PER_LEAF_MOMENTS_FORMAT):
         why = OLD_FORMATS.get(found, "")
         raise CheckpointError(f"{directory}: checkpoint format {found} (written by dstacks_jax "
                               f"{meta.get('library_version')}) is not the supported format "
@@ -117,7 +117,7 @@ def load_checkpoint(directory: str, step: int | None = None
     stack = DecisionStack(stack_config, normalizers)
     abstract = jax.eval_shape(lambda k: init_train_state(stack, train_config, k),
                               jax.random.PRNGKey(0))
-    per_leaf = meta["format_version"] == 2
+    per_leaf = meta["format_version"] == PER_LEAF_MOMENTS_FORMAT
     stored = _with_per_leaf_moments(abstract, train_config) if per_leaf else abstract
     try:
         state = manager.restore(step, args=ocp.args.Composite(

@@ -13,8 +13,9 @@ all K taps' weights side by side ([B*L, C] x [C, K*F]), then a shifted sum of th
 slices. The input is never copied K times, so XLA can fuse the producer of the input (GroupNorm,
 Mish, the step projection) into the GEMM, and the shifted sum into what reads the output; on an
 H100 the im2col copies and the normalisations are separate kernels, about 5 per conv block at
-batch 1 (results/bench/SUMMARY.md, sixth session). Strided convolutions stay im2col. Not yet
-measured on a GPU.
+batch 1 (results/bench/SUMMARY.md, sixth session). Strided convolutions stay im2col. On an H100
+(DDPM-200 plan, same call) it was 5% faster than "matmul" at batch 15 and 14% slower at batch 1
+(sampler_conv_{matmul,shift}_h100.json), so "auto" stays "matmul".
 
 Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
 so checkpoints move between `conv_impl="xla"`, `"matmul"` and `"shift"` unchanged.

@@ -48,8 +48,7 @@ def _normalize(x: jax.Array, epsilon: float) -> tuple[jax.Array, jax.Array]:
 @partial(jax.custom_vjp, nondiff_argnums=(3,))
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float) -> jax.Array:
     """(x - mean) / sqrt(var + epsilon) * scale + bias over the last axis; all float32."""
-    normalized, _ = _normalize(x, epsilon)
-    return normalized * _expand(scale, x.ndim) + _expand(bias, x.ndim)
+    return _layer_norm_fwd(x, scale, bias, epsilon)[0]
 
 
 def _layer_norm_fwd(x, scale, bias, epsilon):
