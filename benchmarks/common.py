@@ -15,7 +15,9 @@ reads. A plan's floor is that times the number of denoising steps.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import functools
 import json
 import math
@@ -75,6 +77,9 @@ flags.DEFINE_string("out", None, "Path of the JSON record to write (required).")
 flags.DEFINE_string("trace_dir", "", "Record a jax.profiler Perfetto trace of one more run here "
                     "(profile_plan: the plan; train: a fused step per batch size, under batchB/); "
                     "benchmarks/trace_summary.py reads it.")
+flags.DEFINE_string("device_lock", "", "Path of a lock file: several benchmark processes on one "
+                    "device prepare (dataset, initial state) at the same time, and each holds the "
+                    "lock from its ceilings to its end, so no two ever time at once.")
 flags.DEFINE_integer("warmup", 1, "Untimed warm-up calls (the first one compiles).")
 flags.DEFINE_enum("matmul_precision", None, ["default", "high", "highest", "bfloat16",
                                              "tensorfloat32", "float32"],
@@ -324,6 +329,21 @@ def measure_pipelined(run: Callable[[int], Any], calls: int, first: int = 0) -> 
         jax.block_until_ready(out)
         seconds = time.perf_counter() - start
     return {"per_call_s": seconds / calls, "calls": calls, "compiles": watch.count}
+
+
+@contextlib.contextmanager
+def exclusive_device(lock_path: str):
+    """Holds an exclusive lock on `lock_path` (created if absent) for the block; a no-op for
+    "". Processes that time on the same device take turns: flock waits for the holder."""
+    if not lock_path:
+        yield
+        return
+    with open(lock_path, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 # ---------------------------------------------------------------------------------------------

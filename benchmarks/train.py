@@ -234,18 +234,27 @@ def main(argv) -> None:
         raise app.UsageError("--out is required")
     precision = common.apply_matmul_precision()
     key = jax.random.PRNGKey(0)
-    ceilings = common.measure_ceilings(common.option("matmul_size"), common.option("copy_mb"),
-                                       common.option("repeats"))
     print(f"device: {common.device_info()}  matmul precision: {precision}")
-    print(common.format_ceilings(ceilings), flush=True)
     start = time.perf_counter()
     cfg = common.stack_config(dtype=common.option("train_dtype"), all_modules_dtype=True)
     dataset = make_dataset(cfg)
+    print(f"dataset ready after {time.perf_counter() - start:.0f} s", flush=True)
     stack = DecisionStack(cfg, dataset.normalizers)
     # The initial state does not depend on the batch size: initialise (and compile) once.
     state = jax.block_until_ready(init_train_state(stack, train_config(1, 1), key))
     print(f"dataset and initial state ready after {time.perf_counter() - start:.0f} s",
           flush=True)
+    with common.exclusive_device(FLAGS.device_lock):
+        print(f"device lock held after {time.perf_counter() - start:.0f} s", flush=True)
+        measure_all(cfg, dataset, stack, state, key, precision, start)
+
+
+def measure_all(cfg: StackConfig, dataset: WindowedDataset, stack: DecisionStack,
+                state: TrainState, key: jax.Array, precision: str, start: float) -> None:
+    """The ceilings, then every batch size's row; prints the tables and writes --out."""
+    ceilings = common.measure_ceilings(common.option("matmul_size"), common.option("copy_mb"),
+                                       common.option("repeats"))
+    print(common.format_ceilings(ceilings), flush=True)
     columns = ["batch", "steps_per_call", "fused_ms", "pipelined_ms", "fused_steps_per_s",
                "observation_ms",
                "reward_ms", "action_ms", "sequential_ms", "speedup", "floor_ms", "ratio_to_floor"]

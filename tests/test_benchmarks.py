@@ -460,3 +460,32 @@ def test_kernel_scopes_attributes_fusions_to_model_scopes(tmp_path):
                                                          "launches_per_step": 2.0}}
     assert result["listed_us_per_step"] == 21.0
     assert json.loads((tmp_path / "scopes.json").read_text())["scopes"] == result["scopes"]
+
+
+def test_exclusive_device_makes_a_second_holder_wait(tmp_path):
+    """Two holders of one --device_lock path never overlap: the second enters only after the
+    first leaves (benchmark processes sharing a GPU time one at a time)."""
+    import threading
+    import time
+
+    lock_path = str(tmp_path / "device.lock")
+    events = []
+
+    def hold(name, seconds):
+        with common.exclusive_device(lock_path):
+            events.append(("enter", name))
+            time.sleep(seconds)
+            events.append(("leave", name))
+
+    first = threading.Thread(target=hold, args=("first", 0.5))
+    first.start()
+    while not events:
+        time.sleep(0.01)
+    second = threading.Thread(target=hold, args=("second", 0.0))
+    second.start()
+    first.join()
+    second.join()
+    assert events == [("enter", "first"), ("leave", "first"), ("enter", "second"),
+                      ("leave", "second")]
+    with common.exclusive_device(""):  # no path: no lock, no file
+        pass

@@ -488,3 +488,79 @@ def test_layer_norm_output_dtype_and_jit():
     assert y.dtype == jnp.bfloat16 and y.shape == x.shape
     grads = jax.grad(lambda p: jnp.sum(model.apply(p, x).astype(jnp.float32)))(params)
     assert all(g.dtype == jnp.float32 for g in jax.tree_util.tree_leaves(grads))
+
+
+class _FlaxAttention:
+    """The transformers' attention as it was before nets/attention.py: flax's module, called the
+    way transformer.Attention called it (a factory, so flax is imported inside tests only)."""
+
+    @staticmethod
+    def make(hidden, num_heads, dropout, dtype):
+        import flax.linen as nn
+
+        class FlaxAttention(nn.Module):
+            @nn.compact
+            def __call__(self, x, context, mask, deterministic):
+                kv = x if context is None else context
+                return nn.MultiHeadDotProductAttention(
+                    num_heads=num_heads, qkv_features=hidden, out_features=hidden,
+                    dropout_rate=dropout, dtype=dtype, param_dtype=jnp.float32,
+                )(x, kv, kv, mask=mask, deterministic=deterministic)
+
+        return FlaxAttention()
+
+
+@pytest.mark.parametrize("cross", [False, True])
+def test_fused_attention_equals_flax_in_init_outputs_dropout_and_gradients(cross):
+    """One-GEMM q/k/v attention must have flax's parameter tree and initial values (same PRNG
+    streams), and give flax's outputs and gradients, dropout on the weights included."""
+    import flax.linen as nn
+
+    from dstacks_jax.nets.transformer import Attention
+
+    hidden, heads, dropout = 16, 4, 0.3
+    x, memory = _normal(0, (3, 6, hidden)), _normal(1, (3, 4, hidden))
+    context = memory if cross else None
+    mask = None if cross else nn.make_causal_mask(jnp.ones((3, 6), jnp.int32))
+    ours = Attention(hidden, heads, dropout)
+    theirs = _FlaxAttention.make(hidden, heads, dropout, jnp.float32)
+    init_args = (x, context, mask, True)
+    params = theirs.init(jax.random.PRNGKey(2), *init_args)
+    ours_params = ours.init(jax.random.PRNGKey(2), *init_args)
+    flat = lambda p: jax.tree_util.tree_leaves_with_path(p["params"])
+    assert [path for path, _ in flat(ours_params)] == [path for path, _ in flat(params)]
+    for (_, a), (_, b) in zip(flat(ours_params), flat(params)):
+        np.testing.assert_array_equal(a, b)
+    # Non-zero biases, so that their use and their gradients are both checked.
+    params = jax.tree_util.tree_map(lambda p: p + 0.1 * _normal(5, p.shape), params)
+    rngs = {"dropout": jax.random.PRNGKey(7)}
+
+    def loss(model, p, x, context):
+        y = model.apply(p, x, context, mask, False, rngs=rngs)
+        return jnp.sum(jnp.sin(y)), y
+
+    for model in (ours, theirs):
+        (value, y), grads = jax.value_and_grad(
+            loss, argnums=(1, 2, 3) if cross else (1, 2), has_aux=True)(model, params, x, context)
+        if model is ours:
+            expected = (y, grads)
+        else:
+            np.testing.assert_allclose(expected[0], y, rtol=1e-5, atol=1e-5)
+            for a, b in zip(jax.tree_util.tree_leaves(expected[1]), jax.tree_util.tree_leaves(grads)):
+                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # Dropout really acts (the comparison above is not between two deterministic runs).
+    deterministic = ours.apply(params, x, context, mask, True)
+    assert not np.allclose(deterministic, expected[0], atol=1e-3)
+
+
+def test_fused_attention_bfloat16_matches_flax():
+    from dstacks_jax.nets.transformer import Attention
+
+    x = _normal(0, (2, 5, 8))
+    ours = Attention(8, 2, 0.0, jnp.bfloat16)
+    theirs = _FlaxAttention.make(8, 2, 0.0, jnp.bfloat16)
+    params = theirs.init(jax.random.PRNGKey(1), x, None, None, True)
+    y_ours = jax.jit(ours.apply, static_argnums=(4,))(params, x, None, None, True)
+    y_theirs = theirs.apply(params, x, None, None, True)
+    assert y_ours.dtype == y_theirs.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.float32(y_ours), np.float32(y_theirs), rtol=2e-2, atol=2e-2)

@@ -4,7 +4,8 @@
 Conventions shared by both: learned positional embeddings, GELU feed-forward, dropout on the
 embeddings, attention weights and residual branches, active only when deterministic=False (the
 caller then passes rngs={'dropout': key} to apply). LayerNorms are nets/layer_norm.py's (flax's
-parameters and function, a faster backward pass on GPU). The residual stream is kept in float32; `dtype`
+parameters and function, a faster backward pass on GPU); attention is nets/attention.py's (flax's
+parameters, q / k / v projected in one GEMM). The residual stream is kept in float32; `dtype`
 is the compute dtype of the dense and attention layers; the output head runs in float32.
 """
 
@@ -14,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from dstacks_jax.nets.attention import FusedMultiHeadAttention
 from dstacks_jax.nets.layer_norm import LayerNorm
 
 
@@ -59,11 +61,11 @@ class Attention(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array | None, mask: jax.Array | None,
                  deterministic: bool) -> jax.Array:
-        kv = x if context is None else context
-        return nn.MultiHeadDotProductAttention(
+        # Named as flax's attention was, so the parameter tree and PRNG streams are unchanged.
+        return FusedMultiHeadAttention(
             num_heads=self.num_heads, qkv_features=self.hidden, out_features=self.hidden,
-            dropout_rate=self.dropout, dtype=self.dtype, param_dtype=jnp.float32,
-        )(x, kv, kv, mask=mask, deterministic=deterministic)
+            dropout_rate=self.dropout, dtype=self.dtype, name="MultiHeadDotProductAttention_0",
+        )(x, context, mask, deterministic)
 
 
 class TransformerBlock(nn.Module):

@@ -1,0 +1,128 @@
+"""Multi-head dot-product attention with the query / key / value projections as one GEMM,
+a drop-in for the flax `nn.MultiHeadDotProductAttention` the transformers used before.
+
+Why: flax projects q, k and v with three separate dense layers. In the fused train step
+(paper size) the two small encoder-decoder transformers run 18 attention layers; on an H200 their
+attention took 1.9 ms of the 12.9 ms step in ~600 kernel launches, most of them small GEMMs and
+their bias reductions (results/bench/SUMMARY.md, seventh session). Here self-attention multiplies
+by the three kernels side by side ([B*L, d] x [d, 3d]) and cross-attention by the key and value
+kernels side by side; the backward pass then has one input-gradient GEMM and one weight-gradient
+GEMM per projection group instead of three.
+
+Parameters, initialisation (same names, shapes, initialisers and PRNG streams) and the dropout
+mask (one [Lq, Lk] mask shared over batch and heads, from the same 'dropout' stream) are flax's,
+so checkpoints and seeded runs carry over; tests/test_attention.py checks both against flax.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import flax.linen as nn
+
+_KERNEL_INIT = nn.initializers.lecun_normal()  # flax's default for attention projections
+
+
+class _HeadsProjection(nn.Module):
+    """The kernel [d_in, H, D] and bias [H, D] of a flax `DenseGeneral(features=(H, D))`,
+    initialised as flax does (the initialiser sees the kernel as [d_in, H * D])."""
+
+    in_features: int
+    num_heads: int
+    head_dim: int
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        shape = (self.in_features, self.num_heads, self.head_dim)
+        kernel = self.param("kernel", lambda key, s: _KERNEL_INIT(
+            key, (s[0], s[1] * s[2]), jnp.float32).reshape(s), shape)
+        bias = self.param("bias", lambda key, s: jnp.zeros((int(np.prod(s)),), jnp.float32)
+                          .reshape(s), shape[1:])
+        return kernel, bias
+
+
+class _OutProjection(nn.Module):
+    """The kernel [H, D, d_out] and bias [d_out] of flax's output `DenseGeneral(axis=(-2, -1))`."""
+
+    num_heads: int
+    head_dim: int
+    out_features: int
+
+    @nn.compact
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        shape = (self.num_heads, self.head_dim, self.out_features)
+        kernel = self.param("kernel", lambda key, s: _KERNEL_INIT(
+            key, (s[0] * s[1], s[2]), jnp.float32).reshape(s), shape)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.out_features,))
+        return kernel, bias
+
+
+def _project(x: jax.Array, kernels: list[jax.Array], biases: list[jax.Array],
+             dtype: Any) -> list[jax.Array]:
+    """x: [B, L, d] -> one [B, L, H, D] per kernel, all from one GEMM."""
+    kernel = jnp.stack(kernels, axis=1).astype(dtype)  # [d, P, H, D]
+    bias = jnp.stack(biases, axis=0).astype(dtype)  # [P, H, D]
+    projected = jnp.einsum("bld,dphe->blphe", x.astype(dtype), kernel) + bias[None, None]
+    return [projected[:, :, i] for i in range(len(kernels))]
+
+
+def attention_weights(query: jax.Array, key: jax.Array, mask: jax.Array | None,
+                      dropout_rate: float, dropout_key: jax.Array | None) -> jax.Array:
+    """Softmax(q k^T / sqrt(D)) as flax computes it, with flax's broadcast dropout.
+
+    query: [B, Lq, H, D], key: [B, Lk, H, D], mask: [B, 1, Lq, Lk] bool | None
+    -> [B, H, Lq, Lk] in query's dtype. dropout_key None: no dropout.
+    """
+    dtype = query.dtype
+    query = query / jnp.sqrt(query.shape[-1]).astype(dtype)
+    weights = jnp.einsum("bqhd,bkhd->bhqk", query, key)
+    if mask is not None:
+        weights = jnp.where(mask, weights, jnp.finfo(dtype).min)
+    weights = jax.nn.softmax(weights).astype(dtype)
+    if dropout_key is not None and dropout_rate > 0.0:
+        keep_prob = 1.0 - dropout_rate
+        keep = jax.random.bernoulli(dropout_key, keep_prob, (1, 1) + weights.shape[-2:])
+        weights = weights * (keep.astype(dtype) / jnp.asarray(keep_prob, dtype))
+    return weights
+
+
+class FusedMultiHeadAttention(nn.Module):
+    """q from x, k / v from `context` (x itself when None), flax's parameter tree
+    ({query, key, value, out} x {kernel, bias}).
+
+    x: [B, Lq, d], context: [B, Lk, d] | None, mask: [B, 1, Lq, Lk] bool | None
+    -> [B, Lq, out_features] in `dtype`. Dropout on the attention weights draws from the
+    'dropout' stream when deterministic=False.
+    """
+
+    num_heads: int
+    qkv_features: int
+    out_features: int
+    dropout_rate: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, context: jax.Array | None, mask: jax.Array | None,
+                 deterministic: bool) -> jax.Array:
+        head_dim = self.qkv_features // self.num_heads
+        heads = lambda name, d_in: _HeadsProjection(d_in, self.num_heads, head_dim, name=name)()
+        kv_input = x if context is None else context
+        (wq, bq), (wk, bk), (wv, bv) = (heads("query", x.shape[-1]),
+                                        heads("key", kv_input.shape[-1]),
+                                        heads("value", kv_input.shape[-1]))
+        if context is None:
+            query, key, value = _project(x, [wq, wk, wv], [bq, bk, bv], self.dtype)
+        else:
+            (query,) = _project(x, [wq], [bq], self.dtype)
+            key, value = _project(context, [wk, wv], [bk, bv], self.dtype)
+        dropout_key = None
+        if self.dropout_rate > 0.0 and not deterministic:
+            dropout_key = self.make_rng("dropout")
+        weights = attention_weights(query, key, mask, self.dropout_rate, dropout_key)
+        attended = jnp.einsum("bhqk,bkhd->bqhd", weights, value)
+        w_out, b_out = _OutProjection(self.num_heads, head_dim, self.out_features, name="out")()
+        return (jnp.einsum("bqhd,hdo->bqo", attended, w_out.astype(self.dtype))
+                + b_out.astype(self.dtype)[None, None])
