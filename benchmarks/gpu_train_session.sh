@@ -40,7 +40,8 @@ for tree in "${TREES[@]}"; do  # BASELINE=dir1,dir2: each one's row is train_bas
         ${LIMIT:-540} "${COMMON[@]}" --train_batch_sizes=32 \
         --out="$OUT/train_baseline_$name.json" > "$OUT/summary_baseline_$name.txt") &
 done
-XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$OUT/hlo --xla_dump_hlo_as_text --xla_dump_hlo_module_re=jit_fused" \
+# NEW_DELAY seconds later, so that (setups taking about as long) the baselines take the lock first.
+sleep "${NEW_DELAY:-0}" && XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$OUT/hlo --xla_dump_hlo_as_text --xla_dump_hlo_module_re=jit_fused" \
     run_step train_new ${LIMIT:-540} "${COMMON[@]}" --train_batch_sizes="$BATCHES" \
     --trace_dir="$OUT/trace_train" --out="$OUT/train_new.json" > "$OUT/summary_new.txt" &
 if [[ -n "${FLAGS_VARIANT:-}" ]]; then

@@ -5,7 +5,8 @@ trace's device processes ("/device:GPU:0"); the derived lines beside them ("XLA 
 "XLA Modules", ...) repeat the same time and are left out. Prints the kernels by total time
 and, with --steps, per denoising step, and the device's busy time against the span from the
 first kernel's start to the last one's end: span - busy is time the GPU sat idle between
-kernels (launch latency, host work, synchronisation). Writes JSON with --out.
+kernels (launch latency, host work, synchronisation), and the kernel time by class (GEMMs,
+each XLA fusion kind). Writes JSON with --out.
 
   python -m benchmarks.trace_summary $OUT/trace --steps=5 --out=$OUT/trace_plan.json
 CPU (a test): --process=/host:CPU --threads= (every thread of the host process).
@@ -18,6 +19,7 @@ import glob
 import gzip
 import json
 import os
+import re
 import sys
 
 from benchmarks.ncu_summary import summarise
@@ -80,13 +82,39 @@ def busy_us(events: list[tuple[str, float, float]]) -> float:
     return total
 
 
+_LIBRARY_GEMM = re.compile(r"gemm|xmma|cutlass|cublas", re.IGNORECASE)
+_FUSION_KIND = re.compile(r"^(loop|input|wrapped)_([a-z_]+?)(?:_fusion)?(?:_\d+)?$")
+
+
+def kernel_class(name: str) -> str:
+    """"gemm" for cuBLAS / CUTLASS kernels and XLA's Triton GEMM fusions ("gemm_fusion_dot_4"),
+    else the XLA fusion kind and root ("loop_concatenate", "input_reduce"); "other" if neither."""
+    if _LIBRARY_GEMM.search(name):
+        return "gemm"
+    match = _FUSION_KIND.match(name)
+    return f"{match.group(1)}_{match.group(2)}" if match else "other"
+
+
+def kernel_classes(kernels: list[dict], steps: int = 1) -> list[dict]:
+    """Summary kernels ({'kernel', 'launches', 'total_us'}) grouped by kernel_class, largest
+    first, with microseconds and launches per step."""
+    groups: dict[str, list[float]] = {}
+    for k in kernels:
+        total = groups.setdefault(kernel_class(k["kernel"]), [0.0, 0.0])
+        total[0] += k["total_us"]
+        total[1] += k["launches"]
+    return [dict(kind=kind, us_per_step=us / steps, launches_per_step=n / steps)
+            for kind, (us, n) in sorted(groups.items(), key=lambda kv: -kv[1][0])]
+
+
 def summarise_trace(events: list[tuple[str, float, float]], steps: int = 1) -> dict:
     """ncu_summary.summarise's totals plus the span, busy and idle time of the device."""
     summary = summarise([(name, duration) for name, _, duration in events], steps)
     span = max(s + d for _, s, d in events) - min(s for _, s, _ in events)
     busy = busy_us(events)
     summary.update(span_us=span, busy_us=busy, idle_us=span - busy,
-                   busy_share=busy / span if span else 0.0, span_us_per_step=span / steps)
+                   busy_share=busy / span if span else 0.0, span_us_per_step=span / steps,
+                   classes=kernel_classes(summary["kernels"], steps))
     return summary
 
 
@@ -107,6 +135,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"({100 * summary['busy_share']:.0f}% busy); per step: "
           f"{summary['launches_per_step']:.0f} kernels, {summary['us_per_step']:.0f} us of "
           f"kernels, {summary['span_us_per_step']:.0f} us of span")
+    for c in summary["classes"][:8]:
+        print(f"  {c['kind']:<20} {c['us_per_step']:9.1f} us per step in "
+              f"{c['launches_per_step']:6.1f} kernels")
     for k in summary["kernels"][:args.top]:
         print(f"{100 * k['share']:5.1f}%  {k['total_us']:9.1f} us  {k['launches']:5d} x "
               f"{k['mean_us']:7.2f} us  {k['kernel'][:90]}")

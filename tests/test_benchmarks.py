@@ -314,10 +314,25 @@ def test_trace_summary_counts_stream_kernels_and_idle_time(tmp_path):
     assert summary["total_us"] == pytest.approx(10.0) and summary["launches_per_step"] == 1.5
     assert (summary["span_us"], summary["busy_us"], summary["idle_us"]) == pytest.approx((14, 9, 5))
     assert summary["kernels"][0]["kernel"] == "gemm" and summary["kernels"][0]["launches"] == 2
+    # "gemm" is a library GEMM, "fusion" no XLA fusion kind: 4 + 4 us and 2 us over 2 steps.
+    assert summary["classes"] == [dict(kind="gemm", us_per_step=4.0, launches_per_step=1.0),
+                                  dict(kind="other", us_per_step=1.0, launches_per_step=0.5)]
     with pytest.raises(ValueError, match="processes .*/device:GPU:0"):
         trace_summary.kernel_events(_trace(events), threads="Stream #9")
     with pytest.raises(FileNotFoundError, match="perfetto_trace"):
         trace_summary.find_trace(str(tmp_path))
+
+
+def test_kernel_class_names_gemms_and_fusion_kinds():
+    from benchmarks.trace_summary import kernel_class
+
+    assert [kernel_class(n) for n in (
+        "sm90_xmma_gemm_f32f32_tf32f32_f32_nn_n_tilesize64x256x32_cublas",
+        "void cutlass::Kernel2<cutlass_80_tensorop_s1688gemm_64x64_16x6_nn_align4>(Params)",
+        "gemm_fusion_dot_46", "loop_concatenate_fusion_5", "loop_concatenate_fusion",
+        "input_add_reduce_fusion_11", "wrapped_slice_7", "memcpy32_post")] == [
+        "gemm", "gemm", "gemm", "loop_concatenate", "loop_concatenate", "input_add_reduce",
+        "wrapped_slice", "other"]
 
 
 def test_profile_plan_writes_a_trace_the_summary_reads(parse_flags, tmp_path, capsys):
