@@ -26,37 +26,21 @@ import flax.linen as nn
 _KERNEL_INIT = nn.initializers.lecun_normal()  # flax's default for attention projections
 
 
-class _HeadsProjection(nn.Module):
-    """The kernel [d_in, H, D] and bias [H, D] of a flax `DenseGeneral(features=(H, D))`,
-    initialised as flax does (the initialiser sees the kernel as [d_in, H * D])."""
+class _DenseGeneralParams(nn.Module):
+    """The kernel and bias of a flax `DenseGeneral`, initialised as flax does: the initialiser
+    sees the kernel as [prod(kernel_shape[:in_dims]), prod(kernel_shape[in_dims:])], and the
+    bias (zeros) has the kernel's output dimensions."""
 
-    in_features: int
-    num_heads: int
-    head_dim: int
-
-    @nn.compact
-    def __call__(self) -> tuple[jax.Array, jax.Array]:
-        shape = (self.in_features, self.num_heads, self.head_dim)
-        kernel = self.param("kernel", lambda key, s: _KERNEL_INIT(
-            key, (s[0], s[1] * s[2]), jnp.float32).reshape(s), shape)
-        bias = self.param("bias", lambda key, s: jnp.zeros((int(np.prod(s)),), jnp.float32)
-                          .reshape(s), shape[1:])
-        return kernel, bias
-
-
-class _OutProjection(nn.Module):
-    """The kernel [H, D, d_out] and bias [d_out] of flax's output `DenseGeneral(axis=(-2, -1))`."""
-
-    num_heads: int
-    head_dim: int
-    out_features: int
+    kernel_shape: tuple[int, ...]
+    in_dims: int
 
     @nn.compact
     def __call__(self) -> tuple[jax.Array, jax.Array]:
-        shape = (self.num_heads, self.head_dim, self.out_features)
-        kernel = self.param("kernel", lambda key, s: _KERNEL_INIT(
-            key, (s[0] * s[1], s[2]), jnp.float32).reshape(s), shape)
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.out_features,))
+        fan_in = int(np.prod(self.kernel_shape[:self.in_dims]))
+        fan_out = int(np.prod(self.kernel_shape[self.in_dims:]))
+        kernel = self.param("kernel", lambda key, shape: _KERNEL_INIT(
+            key, (fan_in, fan_out), jnp.float32).reshape(shape), self.kernel_shape)
+        bias = self.param("bias", nn.initializers.zeros_init(), self.kernel_shape[self.in_dims:])
         return kernel, bias
 
 
@@ -108,7 +92,8 @@ class FusedMultiHeadAttention(nn.Module):
     def __call__(self, x: jax.Array, context: jax.Array | None, mask: jax.Array | None,
                  deterministic: bool) -> jax.Array:
         head_dim = self.qkv_features // self.num_heads
-        heads = lambda name, d_in: _HeadsProjection(d_in, self.num_heads, head_dim, name=name)()
+        heads = lambda name, d_in: _DenseGeneralParams((d_in, self.num_heads, head_dim), 1,
+                                                       name=name)()
         kv_input = x if context is None else context
         (wq, bq), (wk, bk), (wv, bv) = (heads("query", x.shape[-1]),
                                         heads("key", kv_input.shape[-1]),
@@ -123,6 +108,7 @@ class FusedMultiHeadAttention(nn.Module):
             dropout_key = self.make_rng("dropout")
         weights = attention_weights(query, key, mask, self.dropout_rate, dropout_key)
         attended = jnp.einsum("bhqk,bkhd->bqhd", weights, value)
-        w_out, b_out = _OutProjection(self.num_heads, head_dim, self.out_features, name="out")()
+        w_out, b_out = _DenseGeneralParams((self.num_heads, head_dim, self.out_features), 2,
+                                           name="out")()
         return (jnp.einsum("bqhd,hdo->bqo", attended, w_out.astype(self.dtype))
                 + b_out.astype(self.dtype)[None, None])
