@@ -3,15 +3,16 @@ a drop-in for the flax `nn.MultiHeadDotProductAttention` the transformers used b
 
 Why: flax projects q, k and v with three separate dense layers. In the fused train step
 (paper size) the two small encoder-decoder transformers run 18 attention layers; on an H200 their
-attention took 1.9 ms of the 12.9 ms step in ~600 kernel launches, most of them small GEMMs and
-their bias reductions (results/bench/SUMMARY.md, seventh session). Here self-attention multiplies
+attention took 1.9 ms of the 12.9 ms step in ~600 kernel launches: three projection GEMMs per
+layer and direction, with their bias-gradient reductions, beside the mask, softmax and dropout
+(results/bench/SUMMARY.md, seventh session). Here self-attention multiplies
 by the three kernels side by side ([B*L, d] x [d, 3d]) and cross-attention by the key and value
 kernels side by side; the backward pass then has one input-gradient GEMM and one weight-gradient
 GEMM per projection group instead of three.
 
 Parameters, initialisation (same names, shapes, initialisers and PRNG streams) and the dropout
 mask (one [Lq, Lk] mask shared over batch and heads, from the same 'dropout' stream) are flax's,
-so checkpoints and seeded runs carry over; tests/test_attention.py checks both against flax.
+so checkpoints and seeded runs carry over; tests/test_nets.py checks them against flax's module.
 """
 
 from __future__ import annotations
