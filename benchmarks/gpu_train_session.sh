@@ -30,7 +30,8 @@ COMMON=(-m benchmarks.train --preset="$PRESET" --repeats=5 --nosequential --step
 # (ceilings, compile, measurements), so no two processes ever time at the same moment. Each
 # takes an equal share of the GPU memory.
 TREES=(${BASELINE//,/ })
-PROCESSES=$(( ${#TREES[@]} + 1 + ${FLAGS_VARIANT:+1} ))
+PROCESSES=$(( ${#TREES[@]} + 1 ))
+[[ -n "${FLAGS_VARIANT:-}" ]] && PROCESSES=$(( PROCESSES + 1 ))
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $PROCESSES, 3))")
 for tree in "${TREES[@]}"; do  # BASELINE=dir1,dir2: each one's row is train_baseline_DIR
     name=$(basename "$tree")

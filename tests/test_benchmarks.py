@@ -433,6 +433,34 @@ def test_gpu_call_scripts_parse():
         assert result.returncode == 0, (script, result.stderr)
 
 
+def test_gpu_train_session_runs_its_trees_at_tiny_size(tmp_path):
+    """gpu_train_session.sh at CPU size, a baseline tree beside this one, as on the device
+    machine: both processes finish and write their JSON, and the shell itself raises nothing (an arithmetic error there once left the memory share unset).
+    Only its last step, the GPU trace summary, cannot succeed on a CPU."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    baseline = tmp_path / "ab_tree"
+    shutil.copytree(os.path.join(root, "dstacks_jax"), baseline / "dstacks_jax",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    out = tmp_path / "out"
+    env = dict(os.environ, PRESET="tiny", BATCHES="4", BASELINE=str(baseline), OUT=str(out),
+               PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    env.pop("XLA_FLAGS", None)
+    result = subprocess.run(["bash", "benchmarks/gpu_train_session.sh"], cwd=root, env=env,
+                            capture_output=True, text=True, timeout=600)
+    shell_errors = [line for line in result.stderr.splitlines()
+                    if "gpu_train_session.sh: line" in line]
+    assert not shell_errors, shell_errors
+    assert result.stdout.count("exit 0") == 2, result.stdout[-3000:]
+    for name, batches in (("train_new.json", [4]), ("train_baseline_ab_tree.json", [32])):
+        record = json.loads((out / name).read_text())
+        assert [row["batch"] for row in record["rows"]] == batches, name
+
+
 KERNEL_SCOPES_HLO = '''HloModule jit_fused
 
 %fused_reduce.4 (param_0: f32[8,128]) -> f32[128] {
