@@ -75,9 +75,50 @@ def make_optimizer(cfg: OptimizerConfig) -> optax.GradientTransformation:
 
 
 def init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) -> TrainState:
-    """Fresh parameters, EMA copies and optimizer states of every module (jitted: eager flax
-    initialisation dispatches op by op and is slow)."""
-    return jax.jit(lambda k: _init_train_state(stack, cfg, k))(key)
+    """Fresh parameters, EMA copies and optimizer states of every module, on the default device.
+
+    Jitted (eager flax initialisation dispatches op by op and is slow). When the default device
+    is an accelerator it is compiled for and run on the host CPU, then copied over: the
+    paper-size init is ~2,200 small random-number fusions, which XLA:CPU compiled in 15 s on a
+    2-core machine and the GPU backend in ~65 s on an H100 (results/bench/SUMMARY.md, eighth
+    session). Either way the values are the same threefry streams.
+    """
+    init = jax.jit(lambda k: _init_train_state(stack, cfg, k))
+    host = _host_cpu()
+    # Under a trace (eval_shape of the state, as checkpoint restoring does) nothing runs anyway.
+    if host is None or _default_device().platform == "cpu" or isinstance(key, jax.core.Tracer):
+        return init(key)
+    return init_on_host(init, key, host)
+
+
+def init_on_host(init: Callable[[jax.Array], Any], key: jax.Array, host: jax.Device) -> Any:
+    """init(key) run on `host`, its leaves then moved to the default device, uncommitted (as
+    they are when init runs there: a later jit may place them anywhere)."""
+    state = init(jax.device_put(key, host))
+    return jax.tree_util.tree_map(_to_default_device, state)
+
+
+def _to_default_device(x: jax.Array) -> jax.Array:
+    if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):  # typed keys travel as their key data
+        return jax.random.wrap_key_data(_to_default_device(jax.random.key_data(x)),
+                                        impl=jax.random.key_impl(x))
+    return jnp.asarray(np.asarray(x))
+
+
+def _host_cpu() -> jax.Device | None:
+    """The host's CPU device, or None when JAX runs without its CPU backend (JAX_PLATFORMS)."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
+def _default_device() -> jax.Device:
+    """Where uncommitted arrays go: jax.default_device's setting, else the first device."""
+    default = jax.config.jax_default_device
+    if isinstance(default, str):
+        return jax.devices(default)[0]
+    return default if default is not None else jax.devices()[0]
 
 
 def _init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) -> TrainState:

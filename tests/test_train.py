@@ -14,8 +14,8 @@ from dstacks_jax import checkpoints
 from dstacks_jax.loop import fit
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.testing import tiny_dataset, tiny_stack_config, tiny_train_config
-from dstacks_jax.train import (TrainingError, check_finite, init_train_state, make_separate_steps,
-                               make_train_step)
+from dstacks_jax.train import (TrainingError, check_finite, init_on_host, init_train_state,
+                               make_separate_steps, make_train_step)
 
 # Small and fast to compile: transformer observations, MLP reward and action.
 FAST = ("transformer", "mlp", "mlp")
@@ -30,6 +30,44 @@ def _setup(combo=FAST, **train_overrides):
 def _assert_trees_equal(a, b, atol=0.0):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=0)
+
+
+def test_init_on_the_host_gives_the_same_state_uncommitted_and_trainable(key):
+    """The accelerator path of init_train_state (compile and run on the host CPU, then move):
+    the same values as the plain init, leaves left uncommitted as a jitted init leaves them, a
+    typed key kept typed, and the state trains."""
+    stack, dataset, cfg = _setup()
+    plain = init_train_state(stack, cfg, key)
+    init = jax.jit(lambda k: init_train_state(stack, cfg, k))
+    moved = init_on_host(init, key, jax.devices("cpu")[0])
+    _assert_trees_equal(moved, plain)
+    assert not any(leaf.committed for leaf in jax.tree_util.tree_leaves(moved))
+    state, metrics = make_train_step(stack, cfg)(moved, dataset)
+    assert int(state.step) == 1 and np.isfinite(float(metrics["observation"]["loss"]))
+    typed = init_on_host(jax.jit(lambda k: jax.random.split(k)), jax.random.key(0),
+                         jax.devices("cpu")[0])
+    assert jnp.issubdtype(typed.dtype, jax.dtypes.prng_key) and not typed.committed
+
+
+def test_init_train_state_on_an_accelerator_takes_the_host_path_except_under_a_trace(
+        key, monkeypatch):
+    """With a GPU as the default device (faked), init_train_state initialises on the host; its
+    abstract form (jax.eval_shape, as checkpoint restoring uses) must still trace."""
+    import types
+
+    from dstacks_jax import train
+
+    stack, _, cfg = _setup()
+    calls = []
+    monkeypatch.setattr(train, "_default_device", lambda: types.SimpleNamespace(platform="gpu"))
+    monkeypatch.setattr(train, "init_on_host",
+                        lambda *args: calls.append(args) or init_on_host(*args))
+    state = init_train_state(stack, cfg, key)
+    assert len(calls) == 1 and int(state.step) == 0
+    shapes = jax.eval_shape(lambda k: init_train_state(stack, cfg, k), key)
+    assert len(calls) == 1
+    assert jax.tree_util.tree_structure(shapes) == jax.tree_util.tree_structure(state)
+
 
 
 def test_fused_step_equals_separate_module_steps(key):
