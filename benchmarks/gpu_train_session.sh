@@ -26,7 +26,8 @@ source benchmarks/device_call_setup.sh results/bench
 COMMON=(-m benchmarks.train --preset="$PRESET" --repeats=5 --nosequential --steps_per_call=10
         --pipeline_calls=3 --device_lock=/tmp/device.lock)
 # All processes start at once: each prepares its dataset and initial state (60-85 s at paper
-# size on the device machine) while another holds the device lock, and times only under it
+# size while trees initialised on the GPU; this tree now initialises on the host CPU) while
+# another holds the device lock, and times only under it
 # (ceilings, compile, measurements), so no two processes ever time at the same moment. Each
 # takes an equal share of the GPU memory.
 TREES=(${BASELINE//,/ })
