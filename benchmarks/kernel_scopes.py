@@ -20,10 +20,11 @@ import json
 import re
 import sys
 
+from benchmarks.trace_summary import LIBRARY_GEMM
+
 # Scope keys, first match wins: model classes, then the parts of a transformer block.
 SCOPES = (("TemporalUnet", "unet"), ("Transformer", "transformer"))
 PARTS = ("LayerNorm", "Attention", "Dropout", "FeedForward", "Dense")
-LIBRARY_GEMM = re.compile(r"gemm|xmma|cutlass|cublas", re.IGNORECASE)
 
 
 def fusion_bodies(hlo_text: str) -> dict[str, str]:

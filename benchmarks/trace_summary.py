@@ -82,14 +82,15 @@ def busy_us(events: list[tuple[str, float, float]]) -> float:
     return total
 
 
-_LIBRARY_GEMM = re.compile(r"gemm|xmma|cutlass|cublas", re.IGNORECASE)
+# Kernel names of cuBLAS / CUTLASS GEMMs and of XLA's Triton GEMM fusions (also kernel_scopes').
+LIBRARY_GEMM = re.compile(r"gemm|xmma|cutlass|cublas", re.IGNORECASE)
 _FUSION_KIND = re.compile(r"^(loop|input|wrapped)_([a-z_]+?)(?:_fusion)?(?:_\d+)?$")
 
 
 def kernel_class(name: str) -> str:
     """"gemm" for cuBLAS / CUTLASS kernels and XLA's Triton GEMM fusions ("gemm_fusion_dot_4"),
     else the XLA fusion kind and root ("loop_concatenate", "input_reduce"); "other" if neither."""
-    if _LIBRARY_GEMM.search(name):
+    if LIBRARY_GEMM.search(name):
         return "gemm"
     match = _FUSION_KIND.match(name)
     return f"{match.group(1)}_{match.group(2)}" if match else "other"
