@@ -532,3 +532,26 @@ def test_exclusive_device_makes_a_second_holder_wait(tmp_path):
                       ("leave", "second")]
     with common.exclusive_device(""):  # no path: no lock, no file
         pass
+
+
+def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
+    """gpu_sampler_flags.sh at CPU size: the reference row (no extra flags) is measured and
+    packed with the others' logs; a GPU-only flag may fail its own step only."""
+    import os
+    import subprocess
+    import sys
+    import tarfile
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "out"
+    env = dict(os.environ, PRESET="tiny", BATCHES="2", LIMIT="300", OUT=str(out),
+               PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    env.pop("XLA_FLAGS", None)
+    result = subprocess.run(["bash", "benchmarks/gpu_sampler_flags.sh"], cwd=root, env=env,
+                            capture_output=True, text=True, timeout=900)
+    assert "sampler_flags_reference_float32" in result.stdout, result.stdout[-3000:]
+    with tarfile.open(out / "sampler_flags.tar.gz") as archive:
+        names = archive.getnames()
+        record = json.load(archive.extractfile("sampler_flags_reference_float32.json"))
+    assert "sampler_flags_reference_float32.log" in names
+    assert [row["batch"] for row in record["plans"]] == [2]
