@@ -6,6 +6,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import chex
 import pytest
 
 from dstacks_jax.nets import (
@@ -476,6 +477,81 @@ def test_layer_norm_equals_flax_with_its_gradients(shape):
     for a, b in zip(jax.tree_util.tree_leaves(ours_grads), jax.tree_util.tree_leaves(theirs_grads)):
         assert float(jnp.max(jnp.abs(b))) > 1e-2  # a gradient that means something
         np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("x_shape,bias_shape", [((4, 7, 3, 2, 5), (3, 2, 5)), ((2, 3, 7, 6), (6,)),
+                                                  ((4, 7, 6), (6,)), ((5, 6), (6,))])
+def test_add_bias_gradients_equal_autodiff_of_a_plain_add(x_shape, bias_shape):
+    """add_bias's two-stage bias gradient (nets/bias.py) must be the plain broadcast add's, under
+    jit and vmap, and come back in the bias's dtype."""
+    from dstacks_jax.nets.bias import add_bias
+
+    kx, kb, kw = jax.random.split(jax.random.PRNGKey(5), 3)
+    x, bias = jax.random.normal(kx, x_shape), jax.random.normal(kb, bias_shape)
+    weights = jax.random.normal(kw, x_shape)
+    plain = lambda x, b: x + b.reshape((1,) * (x.ndim - b.ndim) + b.shape)
+
+    def loss(add, x, b):
+        return jnp.sum(weights * jnp.sin(add(x, b)))
+
+    np.testing.assert_array_equal(add_bias(x, bias), plain(x, bias))
+    ours = jax.jit(jax.grad(lambda x, b: loss(add_bias, x, b), argnums=(0, 1)))(x, bias)
+    theirs = jax.grad(lambda x, b: loss(plain, x, b), argnums=(0, 1))(x, bias)
+    for a, b in zip(ours, theirs):
+        assert float(jnp.max(jnp.abs(b))) > 1e-1
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    # vmapped over a leading axis of x with a per-example bias, as a vmapped module sees it.
+    xs, biases = jnp.stack([x, 2.0 * x]), jnp.stack([bias, -bias])
+    per_example = lambda add: jax.vmap(jax.grad(lambda x, b: jnp.sum(jnp.sin(add(x, b))), 1))
+    np.testing.assert_allclose(per_example(add_bias)(xs, biases), per_example(plain)(xs, biases),
+                               atol=1e-5, rtol=1e-5)
+    grad_bf16 = jax.grad(lambda b: jnp.sum(add_bias(x.astype(jnp.bfloat16), b)
+                                           .astype(jnp.float32)))(bias.astype(jnp.bfloat16))
+    assert grad_bf16.dtype == jnp.bfloat16
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_dense_equals_flax_dense_in_init_outputs_and_gradients(dtype):
+    """nets/bias.py's Dense must have flax Dense's parameters and initial values and give its
+    outputs; its gradients equal flax's in float32 and, in bfloat16, lie at least as close to
+    the float32 gradients (the bias gradient sums in float32)."""
+    import flax.linen as nn
+
+    from dstacks_jax.nets.bias import Dense
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 7, 8))
+    ours, theirs = Dense(5, dtype=dtype), nn.Dense(5, dtype=dtype, param_dtype=jnp.float32)
+    params = theirs.init(jax.random.PRNGKey(2), x)
+    chex.assert_trees_all_equal(ours.init(jax.random.PRNGKey(2), x), params)
+    np.testing.assert_array_equal(np.asarray(ours.apply(params, x), np.float32),
+                                  np.asarray(theirs.apply(params, x), np.float32))
+    assert ours.apply(params, x).dtype == dtype
+    grads = lambda model: jax.grad(
+        lambda p: jnp.sum(jnp.square(model.apply(p, x).astype(jnp.float32))))(params)["params"]
+    exact = grads(nn.Dense(5))
+    ours_error = jax.tree_util.tree_map(lambda g, e: float(jnp.max(jnp.abs(g - e))), grads(ours), exact)
+    theirs_error = jax.tree_util.tree_map(lambda g, e: float(jnp.max(jnp.abs(g - e))), grads(theirs), exact)
+    if dtype == jnp.float32:
+        assert max(jax.tree_util.tree_leaves(ours_error)) < 1e-4, ours_error
+    else:
+        assert ours_error["bias"] <= theirs_error["bias"] + 1e-6, (ours_error, theirs_error)
+        assert ours_error["kernel"] <= theirs_error["kernel"] + 1e-6, (ours_error, theirs_error)
+
+
+def test_transformer_parameters_unchanged_by_our_dense(monkeypatch):
+    """The transformers' dense layers (nets/bias.py) keep flax Dense's parameter tree and initial
+    values, so checkpoints written before the change load and mean the same."""
+    import flax.linen as nn
+
+    from dstacks_jax.nets import transformer
+
+    model = transformer.EncoderDecoderTransformer(out_dim=3, hidden=16, num_heads=2,
+                                                  num_encoder_layers=1, num_decoder_layers=1,
+                                                  ffn_dim=32, max_len=8)
+    enc, dec = jnp.ones((2, 4, 5)), jnp.ones((2, 6, 3))
+    ours = model.init(jax.random.PRNGKey(0), enc, dec)
+    monkeypatch.setattr(transformer, "Dense", nn.Dense)
+    chex.assert_trees_all_equal(model.init(jax.random.PRNGKey(0), enc, dec), ours)
 
 
 def test_layer_norm_output_dtype_and_jit():

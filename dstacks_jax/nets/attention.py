@@ -8,7 +8,8 @@ layer and direction, with their bias-gradient reductions, beside the mask, softm
 (results/bench/SUMMARY.md, seventh session). Here self-attention multiplies
 by the three kernels side by side ([B*L, d] x [d, 3d]) and cross-attention by the key and value
 kernels side by side; the backward pass then has one input-gradient GEMM and one weight-gradient
-GEMM per projection group instead of three.
+GEMM per projection group instead of three. The bias gradients reduce over the sequence first
+(nets/bias.py).
 
 Parameters, initialisation (same names, shapes, initialisers and PRNG streams) and the dropout
 mask (one [Lq, Lk] mask shared over batch and heads, from the same 'dropout' stream) are flax's,
@@ -23,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
+
+from dstacks_jax.nets.bias import add_bias
 
 _KERNEL_INIT = nn.initializers.lecun_normal()  # flax's default for attention projections
 
@@ -50,7 +53,7 @@ def _project(x: jax.Array, kernels: list[jax.Array], biases: list[jax.Array],
     """x: [B, L, d] -> one [B, L, H, D] per kernel, all from one GEMM."""
     kernel = jnp.stack(kernels, axis=1).astype(dtype)  # [d, P, H, D]
     bias = jnp.stack(biases, axis=0).astype(dtype)  # [P, H, D]
-    projected = jnp.einsum("bld,dphe->blphe", x.astype(dtype), kernel) + bias[None, None]
+    projected = add_bias(jnp.einsum("bld,dphe->blphe", x.astype(dtype), kernel), bias)
     return [projected[:, :, i] for i in range(len(kernels))]
 
 
@@ -111,5 +114,5 @@ class FusedMultiHeadAttention(nn.Module):
         attended = jnp.einsum("bhqk,bkhd->bqhd", weights, value)
         w_out, b_out = _DenseGeneralParams((self.num_heads, head_dim, self.out_features), 2,
                                            name="out")()
-        return (jnp.einsum("bqhd,hdo->bqo", attended, w_out.astype(self.dtype))
-                + b_out.astype(self.dtype)[None, None])
+        return add_bias(jnp.einsum("bqhd,hdo->bqo", attended, w_out.astype(self.dtype)),
+                        b_out.astype(self.dtype))

@@ -24,14 +24,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-
-def _sum_rows(x: jax.Array) -> jax.Array:
-    """[..., L, C] -> [C]: over L first (a partial sum per leading index), then the rest."""
-    if x.ndim < 3:
-        return jnp.sum(x.reshape(-1, x.shape[-1]), axis=0)
-    partial_sums = jnp.sum(x, axis=-2)  # [..., C]
-    partial_sums = jax.lax.optimization_barrier(partial_sums)
-    return jnp.sum(partial_sums.reshape(-1, x.shape[-1]), axis=0)
+from dstacks_jax.nets.bias import sum_to_trailing
 
 
 def _expand(vector: jax.Array, ndim: int) -> jax.Array:
@@ -62,7 +55,7 @@ def _layer_norm_bwd(epsilon, residuals, grad_out):
     grad_normalized = grad_out * _expand(scale, grad_out.ndim)
     grad_x = rstd * (grad_normalized - jnp.mean(grad_normalized, axis=-1, keepdims=True)
                      - normalized * jnp.mean(grad_normalized * normalized, axis=-1, keepdims=True))
-    return grad_x, _sum_rows(grad_out * normalized), _sum_rows(grad_out)
+    return grad_x, sum_to_trailing(grad_out * normalized, 1), sum_to_trailing(grad_out, 1)
 
 
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)

@@ -5,7 +5,8 @@ Conventions shared by both: learned positional embeddings, GELU feed-forward, dr
 embeddings, attention weights and residual branches, active only when deterministic=False (the
 caller then passes rngs={'dropout': key} to apply). LayerNorms are nets/layer_norm.py's (flax's
 parameters and function, a faster backward pass on GPU); attention is nets/attention.py's (flax's
-parameters, q / k / v projected in one GEMM). The residual stream is kept in float32; `dtype`
+parameters, q / k / v projected in one GEMM); dense layers are nets/bias.py's (flax's parameters,
+bias gradients reduced over the sequence first). The residual stream is kept in float32; `dtype`
 is the compute dtype of the dense and attention layers; the output head runs in float32.
 """
 
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from dstacks_jax.nets.attention import FusedMultiHeadAttention
+from dstacks_jax.nets.bias import Dense
 from dstacks_jax.nets.layer_norm import LayerNorm
 
 
@@ -41,9 +43,9 @@ class FeedForward(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
-        h = nn.Dense(self.ffn_dim, dtype=self.dtype, param_dtype=jnp.float32)(x)
+        h = Dense(self.ffn_dim, dtype=self.dtype, param_dtype=jnp.float32)(x)
         h = nn.Dropout(self.dropout)(nn.gelu(h), deterministic=deterministic)
-        return nn.Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32)(h)
+        return Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32)(h)
 
 
 class Attention(nn.Module):
@@ -112,7 +114,7 @@ class _TokenEmbed(nn.Module):
 
     @nn.compact
     def __call__(self, tokens: jax.Array, deterministic: bool) -> jax.Array:
-        h = nn.Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32)(tokens.astype(self.dtype))
+        h = Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32)(tokens.astype(self.dtype))
         pos = self.param("pos_embedding", nn.initializers.normal(0.02), (self.max_len, self.hidden))
         h = h.astype(jnp.float32) + pos[None, : tokens.shape[1], :]
         return nn.Dropout(self.dropout)(h, deterministic=deterministic)
@@ -121,7 +123,7 @@ class _TokenEmbed(nn.Module):
 def _head(out_dim: int, x: jax.Array) -> jax.Array:
     """Final LayerNorm + Dense(out_dim), both float32 (call inside a compact method)."""
     x = LayerNorm(dtype=jnp.float32, param_dtype=jnp.float32)(x)
-    return nn.Dense(out_dim, dtype=jnp.float32, param_dtype=jnp.float32)(x)
+    return Dense(out_dim, dtype=jnp.float32, param_dtype=jnp.float32)(x)
 
 
 class CausalTransformer(nn.Module):
@@ -155,7 +157,7 @@ class CausalTransformer(nn.Module):
                 got = None if cond is None else cond.shape
                 raise ValueError(f"{name}: cond must have shape [B, cond_dim]=({batch}, "
                                  f"{self.cond_dim}), got {got}")
-            c = nn.Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32)(cond.astype(self.dtype))
+            c = Dense(self.hidden, dtype=self.dtype, param_dtype=jnp.float32)(cond.astype(self.dtype))
             h = jnp.concatenate([c.astype(jnp.float32)[:, None, :], h], axis=1)
         elif cond is not None:
             raise ValueError(f"{name}: cond given but cond_dim=0")
