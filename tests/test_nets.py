@@ -554,6 +554,63 @@ def test_transformer_parameters_unchanged_by_our_dense(monkeypatch):
     chex.assert_trees_all_equal(model.init(jax.random.PRNGKey(0), enc, dec), ours)
 
 
+@pytest.mark.parametrize("shape", [(3, 10, 16), (2, 16), (2, 3, 4, 16)])
+def test_group_norm_equals_flax_with_its_gradients(shape):
+    """Our GroupNorm (hand-written backward, two-stage scale / bias reductions) must give flax's
+    outputs and gradients for x, scale and bias, from the same parameters."""
+    import flax.linen as nn
+
+    from dstacks_jax.nets.group_norm import GroupNorm
+
+    kx, kp, kg = jax.random.split(jax.random.PRNGKey(3), 3)
+    x = 3.0 + 2.0 * jax.random.normal(kx, shape)
+    ours, theirs = GroupNorm(num_groups=4), nn.GroupNorm(num_groups=4)
+    params = theirs.init(kp, x)
+    chex.assert_trees_all_equal(ours.init(kp, x), params)
+    params = jax.tree_util.tree_map(lambda p: p + 0.5 * jax.random.normal(kg, p.shape), params)
+    weights = jax.random.normal(kg, shape)
+    loss = lambda model: lambda p, x: jnp.sum(weights * jnp.sin(model.apply(p, x)))
+    np.testing.assert_allclose(ours.apply(params, x), theirs.apply(params, x), atol=1e-5)
+    ours_grads = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(params, x)
+    theirs_grads = jax.grad(loss(theirs), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree_util.tree_leaves(ours_grads), jax.tree_util.tree_leaves(theirs_grads)):
+        assert float(jnp.max(jnp.abs(b))) > 1e-2
+        np.testing.assert_allclose(a, b, atol=2e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="groups"):
+        GroupNorm(num_groups=5).init(kp, x)
+
+
+@pytest.mark.parametrize("conv_impl", ["xla", "matmul", "shift"])
+def test_unet_equals_the_flax_conv_and_group_norm_version(conv_impl, monkeypatch):
+    """The U-Net's own Conv1d and GroupNorm (nets/conv.py, nets/group_norm.py) keep the
+    parameters and initial values it had with flax's nn.Conv / nn.GroupNorm (checkpoints carry
+    over) and give the same outputs and gradients."""
+    import flax.linen as nn
+
+    from dstacks_jax.nets import unet
+
+    model = TemporalUnet(out_dim=3, dim=8, dim_mults=(1, 2), cond_dim=2, conv_impl=conv_impl)
+    x, t, cond = _normal(1, (2, 8, 3)), jnp.array([3, 11]), _normal(2, (2, 2))
+    weights = _normal(3, x.shape)
+    loss = lambda p: jnp.sum(weights * jnp.sin(model.apply(p, x, t, cond)))
+    ours = model.init(jax.random.PRNGKey(0), x, t, cond)
+    ours_out, ours_grads = jax.jit(lambda p: (model.apply(p, x, t, cond), jax.grad(loss)(p)))(ours)
+
+    def flax_conv(features, kernel_size, strides=(1,), padding="SAME",
+                  conv_general_dilated=jax.lax.conv_general_dilated, **kwargs):
+        return nn.Conv(features, (kernel_size,), strides=strides, padding=padding,
+                       conv_general_dilated=conv_general_dilated, **kwargs)
+
+    monkeypatch.setattr(unet, "Conv1d", flax_conv)
+    monkeypatch.setattr(unet, "GroupNorm", nn.GroupNorm)
+    theirs = model.init(jax.random.PRNGKey(0), x, t, cond)
+    chex.assert_trees_all_equal(ours, theirs)
+    theirs_out, theirs_grads = jax.jit(
+        lambda p: (model.apply(p, x, t, cond), jax.grad(loss)(p)))(theirs)
+    np.testing.assert_allclose(ours_out, theirs_out, atol=2e-5)
+    chex.assert_trees_all_close(ours_grads, theirs_grads, atol=1e-4, rtol=1e-4)
+
+
 def test_layer_norm_output_dtype_and_jit():
     from dstacks_jax.nets.layer_norm import LayerNorm
 

@@ -33,9 +33,9 @@ def sum_to_trailing(x: jax.Array, trailing_ndim: int) -> jax.Array:
     return jnp.sum(partial_sums.reshape((-1,) + features), axis=0)
 
 
-def _broadcast(bias: jax.Array, ndim: int) -> jax.Array:
+def broadcast_to_rank(vector: jax.Array, ndim: int) -> jax.Array:
     """[*F] -> [1, ..., 1, *F] (explicit: the tests forbid implicit rank promotion)."""
-    return bias.reshape((1,) * (ndim - bias.ndim) + bias.shape)
+    return vector.reshape((1,) * (ndim - vector.ndim) + vector.shape)
 
 
 def add_bias(x: jax.Array, bias: jax.Array) -> jax.Array:
@@ -45,7 +45,7 @@ def add_bias(x: jax.Array, bias: jax.Array) -> jax.Array:
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def _add_bias(bias_ndim: int, bias_dtype: Any, x: jax.Array, bias: jax.Array) -> jax.Array:
-    return x + _broadcast(bias, x.ndim).astype(x.dtype)
+    return x + broadcast_to_rank(bias, x.ndim).astype(x.dtype)
 
 
 def _add_bias_fwd(bias_ndim, bias_dtype, x, bias):

@@ -18,16 +18,19 @@ batch 1 (results/bench/SUMMARY.md, sixth session). Strided convolutions stay im2
 (sampler_conv_{matmul,shift}_h100.json), so "auto" stays "matmul".
 
 Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
-so checkpoints move between `conv_impl="xla"`, `"matmul"` and `"shift"` unchanged.
+so checkpoints move between `conv_impl="xla"`, `"matmul"` and `"shift"` unchanged. Their
+biases are added by nets/bias.py (a faster bias gradient on GPU).
 """
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+
+from dstacks_jax.nets.bias import add_bias
 
 CONV_IMPLS = ("xla", "matmul", "shift")
 
@@ -119,6 +122,38 @@ def shift_conv_general_dilated(lhs: jax.Array, rhs: jax.Array, window_strides: S
 GEMM_CONVS = {"matmul": matmul_conv_general_dilated, "shift": shift_conv_general_dilated}
 
 
+class Conv1d(nn.Module):
+    """Flax `nn.Conv(features, (kernel_size,), strides, padding)` over [B, L, C] with the bias
+    added by nets/bias.py (its gradient sums over L first: the plain sum over B x L rows was one
+    of the slow reductions of the train step), and `conv_general_dilated` one of this module's
+    GEMM forms or lax's. Same parameters ("kernel" [K, C, F], LeCun normal; "bias" [F], zeros),
+    the same PRNG streams, inputs and parameters cast to `dtype` as flax does."""
+
+    features: int
+    kernel_size: int
+    strides: tuple[int] = (1,)
+    padding: Any = "SAME"
+    conv_general_dilated: Callable = jax.lax.conv_general_dilated
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x: [B, L, C] -> [B, L_out, features]."""
+        if x.ndim != 3:
+            raise ValueError(f"Conv1d: expected [B, L, C], got shape {x.shape}")
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (self.kernel_size, x.shape[-1], self.features), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        padding = self.padding if isinstance(self.padding, str) else [tuple(p) for p in self.padding]
+        numbers = jax.lax.conv_dimension_numbers(x.shape, kernel.shape, ("NWC", "WIO", "NWC"))
+        y = self.conv_general_dilated(x, kernel, tuple(self.strides), padding, lhs_dilation=(1,),
+                                      rhs_dilation=(1,), dimension_numbers=numbers,
+                                      feature_group_count=1)
+        return add_bias(y, bias)
+
+
 class MatmulConvTranspose(nn.Module):
     """Flax `nn.ConvTranspose(features, (4,), strides=(2,), padding=((2, 2),))` (length L -> 2L)
     as two GEMMs, one per output parity (polyphase), with the same parameters.
@@ -147,4 +182,4 @@ class MatmulConvTranspose(nn.Module):
         even_w = jnp.concatenate([kernel[0], kernel[2]], axis=0)  # [2C, F]
         odd_w = jnp.concatenate([kernel[1], kernel[3]], axis=0)
         y = jnp.stack([even @ even_w, odd @ odd_w], axis=2)  # [B, L, 2, F]
-        return y.reshape(batch, 2 * length, self.features) + bias[None, None, :]
+        return add_bias(y.reshape(batch, 2 * length, self.features), bias)

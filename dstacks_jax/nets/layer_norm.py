@@ -24,12 +24,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from dstacks_jax.nets.bias import sum_to_trailing
-
-
-def _expand(vector: jax.Array, ndim: int) -> jax.Array:
-    """[C] -> [1, ..., 1, C] (explicit: the tests forbid implicit rank promotion)."""
-    return vector.reshape((1,) * (ndim - 1) + vector.shape)
+from dstacks_jax.nets.bias import broadcast_to_rank, sum_to_trailing
 
 
 def _normalize(x: jax.Array, epsilon: float) -> tuple[jax.Array, jax.Array]:
@@ -46,13 +41,13 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float) 
 
 def _layer_norm_fwd(x, scale, bias, epsilon):
     normalized, rstd = _normalize(x, epsilon)
-    return (normalized * _expand(scale, x.ndim) + _expand(bias, x.ndim),
+    return (normalized * broadcast_to_rank(scale, x.ndim) + broadcast_to_rank(bias, x.ndim),
             (normalized, rstd, scale))
 
 
 def _layer_norm_bwd(epsilon, residuals, grad_out):
     normalized, rstd, scale = residuals
-    grad_normalized = grad_out * _expand(scale, grad_out.ndim)
+    grad_normalized = grad_out * broadcast_to_rank(scale, grad_out.ndim)
     grad_x = rstd * (grad_normalized - jnp.mean(grad_normalized, axis=-1, keepdims=True)
                      - normalized * jnp.mean(grad_normalized * normalized, axis=-1, keepdims=True))
     return grad_x, sum_to_trailing(grad_out * normalized, 1), sum_to_trailing(grad_out, 1)

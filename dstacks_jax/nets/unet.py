@@ -20,17 +20,19 @@ import jax.numpy as jnp
 import flax.linen as nn
 import flax.struct
 
-from dstacks_jax.nets.conv import CONV_IMPLS, GEMM_CONVS, MatmulConvTranspose
+from dstacks_jax.nets.conv import CONV_IMPLS, GEMM_CONVS, Conv1d, MatmulConvTranspose
 from dstacks_jax.nets.embeddings import mish, sinusoidal_embedding
+from dstacks_jax.nets.group_norm import GroupNorm
 
 
-def conv1d(features: int, kernel_size: int, impl: str, dtype: Any, **kwargs) -> nn.Conv:
-    """nn.Conv over [B, H, C]; impl "matmul" computes it as one GEMM (nets/conv.py says why)."""
+def conv1d(features: int, kernel_size: int, impl: str, dtype: Any, **kwargs) -> Conv1d:
+    """flax nn.Conv over [B, H, C] (nets/conv.py: Conv1d); impl "matmul" / "shift" computes it as
+    GEMMs (nets/conv.py says why)."""
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl: expected one of {CONV_IMPLS}, got {impl!r}")
-    custom = GEMM_CONVS.get(impl)
-    return nn.Conv(features, (kernel_size,), dtype=dtype, param_dtype=jnp.float32,
-                   conv_general_dilated=custom, **kwargs)
+    conv = GEMM_CONVS.get(impl, jax.lax.conv_general_dilated)
+    return Conv1d(features, kernel_size, dtype=dtype, param_dtype=jnp.float32,
+                  conv_general_dilated=conv, **kwargs)
 
 
 class ConvBlock(nn.Module):
@@ -49,8 +51,8 @@ class ConvBlock(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         h = conv1d(self.features, self.kernel_size, self.conv_impl, self.dtype,
                    padding="SAME", name="Conv_0")(x)
-        h = nn.GroupNorm(num_groups=self.num_groups, dtype=jnp.float32,
-                         param_dtype=jnp.float32)(h.astype(jnp.float32))
+        h = GroupNorm(num_groups=self.num_groups, dtype=jnp.float32,
+                      param_dtype=jnp.float32)(h.astype(jnp.float32))
         return mish(h).astype(self.dtype)
 
 
@@ -310,8 +312,8 @@ class TemporalUnet(nn.Module):
 
         h = ConvBlock(self.dim, self.kernel_size, self.num_groups, self.dtype, self.conv_impl,
                       name="final_block")(h)
-        final_conv = nn.Conv(self.out_dim, (1,), dtype=jnp.float32, param_dtype=jnp.float32,
-                             name="final_conv")
+        final_conv = Conv1d(self.out_dim, 1, dtype=jnp.float32, param_dtype=jnp.float32,
+                            name="final_conv")
         return final_conv(h.astype(jnp.float32))
 
 

@@ -1,0 +1,84 @@
+"""GroupNorm with a hand-written backward pass, a drop-in for `flax.linen.GroupNorm` in the U-Net.
+
+Why: in the fused train step on an H100 (paper size, batch 32) XLA fused each U-Net GroupNorm's
+backward with its scale / bias gradients, reductions over all B x H = 3,200 rows that keep only
+128-1,024 columns; those kernels ran 20-90 us each, ~1 ms of the step (results/bench/SUMMARY.md,
+ninth session). As in nets/layer_norm.py, the scale / bias gradients here sum over H first and
+then over the batch (nets/bias.py: sum_to_trailing).
+
+Same parameters as flax's ("scale" ones, "bias" zeros, shapes [C]), epsilon 1e-6, statistics over
+every axis but the batch within each of `num_groups` channel groups, flax's fast variance
+(E[x^2] - E[x]^2, clipped at 0) so the forward pass matches flax's. All float32 inside; the
+output is cast to `dtype`.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from dstacks_jax.nets.bias import broadcast_to_rank, sum_to_trailing
+
+
+def _grouped(x: jax.Array, num_groups: int) -> tuple[jax.Array, tuple[int, ...]]:
+    """[B, ..., C] -> [B, ..., G, C/G] and the axes of one group's statistics."""
+    grouped = x.reshape(x.shape[:-1] + (num_groups, x.shape[-1] // num_groups))
+    return grouped, tuple(range(1, x.ndim - 1)) + (x.ndim,)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, num_groups: int,
+               epsilon: float) -> jax.Array:
+    """Group-normalised x * scale + bias; x: [B, ..., C], all float32."""
+    return _group_norm_fwd(x, scale, bias, num_groups, epsilon)[0]
+
+
+def _group_norm_fwd(x, scale, bias, num_groups, epsilon):
+    grouped, axes = _grouped(x, num_groups)
+    mean = jnp.mean(grouped, axis=axes, keepdims=True)
+    variance = jnp.maximum(jnp.mean(jnp.square(grouped), axis=axes, keepdims=True)
+                           - jnp.square(mean), 0.0)
+    rstd = jax.lax.rsqrt(variance + epsilon)
+    normalized = ((grouped - mean) * rstd).reshape(x.shape)
+    out = normalized * broadcast_to_rank(scale, x.ndim) + broadcast_to_rank(bias, x.ndim)
+    return out, (normalized, rstd, scale)
+
+
+def _group_norm_bwd(num_groups, epsilon, residuals, grad_out):
+    normalized, rstd, scale = residuals
+    grad_normalized, axes = _grouped(grad_out * broadcast_to_rank(scale, grad_out.ndim), num_groups)
+    normalized_grouped, _ = _grouped(normalized, num_groups)
+    grad_x = rstd * (grad_normalized - jnp.mean(grad_normalized, axis=axes, keepdims=True)
+                     - normalized_grouped * jnp.mean(grad_normalized * normalized_grouped,
+                                                     axis=axes, keepdims=True))
+    return (grad_x.reshape(grad_out.shape), sum_to_trailing(grad_out * normalized, 1),
+            sum_to_trailing(grad_out, 1))
+
+
+group_norm.defvjp(_group_norm_fwd, _group_norm_bwd)
+
+
+class GroupNorm(nn.Module):
+    """`flax.linen.GroupNorm(num_groups)` with the backward pass above.
+    x: [B, ..., C] (C divisible by num_groups) -> the same shape in `dtype`."""
+
+    num_groups: int = 32
+    epsilon: float = 1e-6
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        features = x.shape[-1]
+        if x.ndim < 2 or features % self.num_groups != 0:
+            raise ValueError(f"GroupNorm: {features} channels (shape {x.shape}) do not split into "
+                             f"{self.num_groups} groups over a batch axis")
+        scale = self.param("scale", nn.initializers.ones, (features,), self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros, (features,), self.param_dtype)
+        return group_norm(x.astype(jnp.float32), scale.astype(jnp.float32),
+                          bias.astype(jnp.float32), self.num_groups,
+                          self.epsilon).astype(self.dtype)
