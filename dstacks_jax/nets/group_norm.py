@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from dstacks_jax.nets.bias import broadcast_to_rank, sum_to_trailing
+from dstacks_jax.nets.layer_norm import normalized_input_grad, scale_and_bias
 
 
 def _grouped(x: jax.Array, num_groups: int) -> tuple[jax.Array, tuple[int, ...]]:
@@ -52,9 +53,7 @@ def _group_norm_bwd(num_groups, epsilon, residuals, grad_out):
     normalized, rstd, scale = residuals
     grad_normalized, axes = _grouped(grad_out * broadcast_to_rank(scale, grad_out.ndim), num_groups)
     normalized_grouped, _ = _grouped(normalized, num_groups)
-    grad_x = rstd * (grad_normalized - jnp.mean(grad_normalized, axis=axes, keepdims=True)
-                     - normalized_grouped * jnp.mean(grad_normalized * normalized_grouped,
-                                                     axis=axes, keepdims=True))
+    grad_x = normalized_input_grad(grad_normalized, normalized_grouped, rstd, axes)
     return (grad_x.reshape(grad_out.shape), sum_to_trailing(grad_out * normalized, 1),
             sum_to_trailing(grad_out, 1))
 
@@ -77,8 +76,6 @@ class GroupNorm(nn.Module):
         if x.ndim < 2 or features % self.num_groups != 0:
             raise ValueError(f"GroupNorm: {features} channels (shape {x.shape}) do not split into "
                              f"{self.num_groups} groups over a batch axis")
-        scale = self.param("scale", nn.initializers.ones, (features,), self.param_dtype)
-        bias = self.param("bias", nn.initializers.zeros, (features,), self.param_dtype)
-        return group_norm(x.astype(jnp.float32), scale.astype(jnp.float32),
-                          bias.astype(jnp.float32), self.num_groups,
+        scale, bias = scale_and_bias(self, features)
+        return group_norm(x.astype(jnp.float32), scale, bias, self.num_groups,
                           self.epsilon).astype(self.dtype)

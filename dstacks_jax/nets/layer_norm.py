@@ -33,6 +33,21 @@ def _normalize(x: jax.Array, epsilon: float) -> tuple[jax.Array, jax.Array]:
     return centred * rstd, rstd
 
 
+def normalized_input_grad(grad_normalized: jax.Array, normalized: jax.Array, rstd: jax.Array,
+                          axes: tuple[int, ...]) -> jax.Array:
+    """The gradient for x of normalized = (x - mean(x)) * rstd, statistics over `axes`."""
+    mean = lambda v: jnp.mean(v, axis=axes, keepdims=True)
+    return rstd * (grad_normalized - mean(grad_normalized)
+                   - normalized * mean(grad_normalized * normalized))
+
+
+def scale_and_bias(module: nn.Module, features: int) -> tuple[jax.Array, jax.Array]:
+    """A norm's flax parameters ("scale" ones, "bias" zeros, [features]) in float32."""
+    scale = module.param("scale", nn.initializers.ones, (features,), module.param_dtype)
+    bias = module.param("bias", nn.initializers.zeros, (features,), module.param_dtype)
+    return scale.astype(jnp.float32), bias.astype(jnp.float32)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(3,))
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, epsilon: float) -> jax.Array:
     """(x - mean) / sqrt(var + epsilon) * scale + bias over the last axis; all float32."""
@@ -48,8 +63,7 @@ def _layer_norm_fwd(x, scale, bias, epsilon):
 def _layer_norm_bwd(epsilon, residuals, grad_out):
     normalized, rstd, scale = residuals
     grad_normalized = grad_out * broadcast_to_rank(scale, grad_out.ndim)
-    grad_x = rstd * (grad_normalized - jnp.mean(grad_normalized, axis=-1, keepdims=True)
-                     - normalized * jnp.mean(grad_normalized * normalized, axis=-1, keepdims=True))
+    grad_x = normalized_input_grad(grad_normalized, normalized, rstd, (-1,))
     return grad_x, sum_to_trailing(grad_out * normalized, 1), sum_to_trailing(grad_out, 1)
 
 
@@ -65,8 +79,5 @@ class LayerNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        features = x.shape[-1]
-        scale = self.param("scale", nn.initializers.ones, (features,), self.param_dtype)
-        bias = self.param("bias", nn.initializers.zeros, (features,), self.param_dtype)
-        return layer_norm(x.astype(jnp.float32), scale.astype(jnp.float32),
-                          bias.astype(jnp.float32), self.epsilon).astype(self.dtype)
+        scale, bias = scale_and_bias(self, x.shape[-1])
+        return layer_norm(x.astype(jnp.float32), scale, bias, self.epsilon).astype(self.dtype)
