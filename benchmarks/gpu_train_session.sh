@@ -8,10 +8,11 @@
 #   train_new:       this tree at batches $BATCHES (default 32,128,256), a jax.profiler trace of
 #                    one call (10 steps) per batch and the optimised HLO of the step (the trace's
 #                    kernel names are its fusions)
-#   train_flags:     with FLAGS_VARIANT set, this tree at batch 32 again under those extra XLA
-#                    flags (e.g. FLAGS_VARIANT="--xla_gpu_enable_command_buffer=" to launch kernels
-#                    one by one instead of CUDA graphs: the H200 trace had the GPU idle 2.1 ms per
-#                    step inside the 10-step scan)
+#   train_flags:     with FLAGS_VARIANT and / or VARIANT_ARGS set, this tree at batch 32 again
+#                    under those extra XLA flags and benchmark arguments (e.g.
+#                    FLAGS_VARIANT="--xla_gpu_enable_command_buffer=" to launch kernels one by one
+#                    instead of CUDA graphs; VARIANT_ARGS=--conv_impl=shift for the U-Net's
+#                    convolutions without im2col copies)
 # Each row is written to the JSON as it finishes, so a time-limited step keeps what it measured;
 # LIMIT (default 540 s) bounds every process.
 # (The call of commit 30632c8 ran this script's earlier form: flat vs per-leaf Adam, one step
@@ -32,7 +33,8 @@ COMMON=(-m benchmarks.train --preset="$PRESET" --repeats=5 --nosequential --step
 # takes an equal share of the GPU memory.
 TREES=(${BASELINE//,/ })
 PROCESSES=$(( ${#TREES[@]} + 1 ))
-[[ -n "${FLAGS_VARIANT:-}" ]] && PROCESSES=$(( PROCESSES + 1 ))
+VARIANT="${FLAGS_VARIANT:-}${VARIANT_ARGS:-}"
+[[ -n "$VARIANT" ]] && PROCESSES=$(( PROCESSES + 1 ))
 export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / $PROCESSES, 3))")
 for tree in "${TREES[@]}"; do  # BASELINE=dir1,dir2: each one's row is train_baseline_DIR
     name=$(basename "$tree")
@@ -46,9 +48,11 @@ done
 sleep "${NEW_DELAY:-0}" && XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$OUT/hlo --xla_dump_hlo_as_text --xla_dump_hlo_module_re=jit_fused" \
     run_step train_new ${LIMIT:-540} "${COMMON[@]}" --train_batch_sizes="$BATCHES" \
     --trace_dir="$OUT/trace_train" --out="$OUT/train_new.json" > "$OUT/summary_new.txt" &
-if [[ -n "${FLAGS_VARIANT:-}" ]]; then
-    XLA_FLAGS="${XLA_FLAGS:-} $FLAGS_VARIANT" run_step train_flags ${LIMIT:-540} "${COMMON[@]}" \
-        --train_batch_sizes=32 --out="$OUT/train_flags.json" > "$OUT/summary_flags.txt" &
+if [[ -n "$VARIANT" ]]; then
+    read -r variant_flags <<< "${XLA_FLAGS:-} ${FLAGS_VARIANT:-}"  # trimmed: XLA reads " " as a file
+    XLA_FLAGS="$variant_flags" run_step train_flags ${LIMIT:-540} "${COMMON[@]}" \
+        ${VARIANT_ARGS:-} --train_batch_sizes=32 --out="$OUT/train_flags.json" \
+        > "$OUT/summary_flags.txt" &
 fi
 wait
 cat "$OUT"/summary_*.txt && rm -f "$OUT"/summary_*.txt

@@ -435,7 +435,9 @@ def test_gpu_call_scripts_parse():
 
 def test_gpu_train_session_runs_its_trees_at_tiny_size(tmp_path):
     """gpu_train_session.sh at CPU size, a baseline tree beside this one, as on the device
-    machine: both processes finish and write their JSON, and the shell itself raises nothing (an arithmetic error there once left the memory share unset).
+    machine, with a variant process (VARIANT_ARGS) beside them: all three finish and write their
+    JSON, and the shell itself raises nothing (an arithmetic error there once left the memory
+    share unset).
     Only its last step, the GPU trace summary, cannot succeed on a CPU."""
     import os
     import shutil
@@ -448,6 +450,7 @@ def test_gpu_train_session_runs_its_trees_at_tiny_size(tmp_path):
                     ignore=shutil.ignore_patterns("__pycache__"))
     out = tmp_path / "out"
     env = dict(os.environ, PRESET="tiny", BATCHES="4", BASELINE=str(baseline), OUT=str(out),
+               VARIANT_ARGS="--conv_impl=shift",
                PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
     env.pop("XLA_FLAGS", None)
     result = subprocess.run(["bash", "benchmarks/gpu_train_session.sh"], cwd=root, env=env,
@@ -455,10 +458,13 @@ def test_gpu_train_session_runs_its_trees_at_tiny_size(tmp_path):
     shell_errors = [line for line in result.stderr.splitlines()
                     if "gpu_train_session.sh: line" in line]
     assert not shell_errors, shell_errors
-    assert result.stdout.count("exit 0") == 2, result.stdout[-3000:]
-    for name, batches in (("train_new.json", [4]), ("train_baseline_ab_tree.json", [32])):
+    assert result.stdout.count("exit 0") == 3, result.stdout[-3000:]
+    for name, batches in (("train_new.json", [4]), ("train_baseline_ab_tree.json", [32]),
+                          ("train_flags.json", [32])):
         record = json.loads((out / name).read_text())
         assert [row["batch"] for row in record["rows"]] == batches, name
+    # The variant process ran with its extra argument (and no stray XLA_FLAGS).
+    assert "--conv_impl=shift" in json.loads((out / "train_flags.json").read_text())["command"]
 
 
 KERNEL_SCOPES_HLO = '''HloModule jit_fused
