@@ -160,6 +160,12 @@ def make_module_update(module: Module, cfg: OptimizerConfig) -> Callable:
         (loss, metrics), grads = jax.value_and_grad(module.loss, has_aux=True)(
             state.params, window, key)
         flat_grads, unravel = ravel_pytree(grads)
+        # Materialised once, then read by both the finiteness check and Adam. Without the
+        # barrier XLA fused the concatenation of the gradient leaves into the check's reduction
+        # as well: on an H100 the U-Net's 60M gradients were concatenated twice and reduced from
+        # 51 separate buffers, 1.07 ms per step for work of ~0.3 ms (results/bench/SUMMARY.md,
+        # ninth session).
+        flat_grads = jax.lax.optimization_barrier(flat_grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(jnp.vdot(flat_grads, flat_grads))
         flat_updates, opt_state = optimizer.update(flat_grads, state.opt_state)
         params = optax.apply_updates(state.params, unravel(flat_updates))
