@@ -4,7 +4,7 @@
 # puts the repository on PYTHONPATH, makes $OUT (DEFAULT_OUT unless OUT is set) and records the
 # card in $OUT/gpu.txt. `install_carried_wheels LOG` installs the wheels carried in .whl/ (the
 # device machine has no package index) into /tmp/site and puts them on PYTHONPATH.
-# `run_step NAME TIMEOUT ARGS...` runs one `python3 ARGS` under a time limit.
+# `run_step NAME TIMEOUT ARGS...` runs one `python3 ARGS` under a time limit (XLA_FLAGS trimmed).
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 OUT=${OUT:-$1}
 mkdir -p "$OUT"
@@ -21,6 +21,8 @@ install_carried_wheels() {  # install_carried_wheels LOG: a no-op without .whl/*
 run_step() {  # run_step NAME TIMEOUT ARGS...: its log in $OUT/NAME.log; prints exit and log tail
     local name=$1 limit=$2; shift 2
     echo "=== $name"
-    timeout "$limit" python3 "$@" > "$OUT/$name.log" 2>&1
+    # Trimmed: XLA reads a value that does not start with "--" (a lone space) as a flags file.
+    local xla_flags; read -r xla_flags <<< "${XLA_FLAGS:-}"
+    XLA_FLAGS="$xla_flags" timeout "$limit" python3 "$@" > "$OUT/$name.log" 2>&1
     echo "exit $?"; grep -v "^\s*$" "$OUT/$name.log" | grep -iv "warn\|warp\|libtpu" | tail -20
 }

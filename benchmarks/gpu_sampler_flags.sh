@@ -22,8 +22,7 @@ VARIANTS=(
 for dtype in ${DTYPES:-float32}; do
     for variant in "${VARIANTS[@]}"; do
         name="sampler_flags_${variant%%|*}_$dtype"
-        read -r flags <<< "${XLA_FLAGS:-} ${variant#*|}"  # trimmed: XLA reads " " as a file name
-        XLA_FLAGS="$flags" run_step "$name" "$LIMIT" -m benchmarks.sampler \
+        XLA_FLAGS="${XLA_FLAGS:-} ${variant#*|}" run_step "$name" "$LIMIT" -m benchmarks.sampler \
             --preset="$PRESET" --conv_impl=matmul --dtypes="$dtype" --batch_sizes="$BATCHES" \
             --samplers=ddpm --act_samplers= --repeats=3 --out="$OUT/$name.json"
     done

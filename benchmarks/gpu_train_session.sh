@@ -49,8 +49,7 @@ sleep "${NEW_DELAY:-0}" && XLA_FLAGS="${XLA_FLAGS:-} --xla_dump_to=$OUT/hlo --xl
     run_step train_new ${LIMIT:-540} "${COMMON[@]}" --train_batch_sizes="$BATCHES" \
     --trace_dir="$OUT/trace_train" --out="$OUT/train_new.json" > "$OUT/summary_new.txt" &
 if [[ -n "$VARIANT" ]]; then
-    read -r variant_flags <<< "${XLA_FLAGS:-} ${FLAGS_VARIANT:-}"  # trimmed: XLA reads " " as a file
-    XLA_FLAGS="$variant_flags" run_step train_flags ${LIMIT:-540} "${COMMON[@]}" \
+    XLA_FLAGS="${XLA_FLAGS:-} ${FLAGS_VARIANT:-}" run_step train_flags ${LIMIT:-540} "${COMMON[@]}" \
         ${VARIANT_ARGS:-} --train_batch_sizes=32 --out="$OUT/train_flags.json" \
         > "$OUT/summary_flags.txt" &
 fi
