@@ -4,7 +4,8 @@
 # reference (no extra flags) first, so every row is compared on the same card in the same call.
 # The plan's glue around its GEMMs (bias adds, im2col concatenations, GroupNorm statistics) is
 # ~half its kernel time (SUMMARY, eighth session); these flags ask XLA to fuse more of it into
-# the GEMMs (cuBLASLt epilogues, Triton GEMM fusions for every dot).
+# the GEMMs (cuBLASLt epilogues, Triton GEMM fusions for every dot), each also with the
+# shift convolutions.
 # A flag that this XLA does not know fails only its own step.
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_sampler_flags.sh
 # PRESET=tiny runs it at CPU size (its test).
@@ -13,17 +14,21 @@ PRESET=${PRESET:-paper}
 BATCHES=${BATCHES:-1,15}
 LIMIT=${LIMIT:-100}
 source benchmarks/device_call_setup.sh results/bench
+# name|extra XLA flags|convolution form (nets/conv.py: "matmul" im2col GEMMs, "shift" one GEMM
+# over all taps then a shifted sum, whose input a Triton GEMM fusion can read without a copy)
 VARIANTS=(
-    "reference|"
-    "cublaslt|--xla_gpu_enable_cublaslt=true"
-    "triton_any|--xla_gpu_triton_gemm_any=true"
-    "triton_any_exhaustive|--xla_gpu_triton_gemm_any=true --xla_gpu_exhaustive_tiling_search=true"
+    "reference||matmul"
+    "cublaslt|--xla_gpu_enable_cublaslt=true|matmul"
+    "triton_any|--xla_gpu_triton_gemm_any=true|matmul"
+    "shift||shift"
+    "triton_any_shift|--xla_gpu_triton_gemm_any=true|shift"
 )
 for dtype in ${DTYPES:-float32}; do
     for variant in "${VARIANTS[@]}"; do
-        name="sampler_flags_${variant%%|*}_$dtype"
-        XLA_FLAGS="${XLA_FLAGS:-} ${variant#*|}" run_step "$name" "$LIMIT" -m benchmarks.sampler \
-            --preset="$PRESET" --conv_impl=matmul --dtypes="$dtype" --batch_sizes="$BATCHES" \
+        IFS="|" read -r label flags conv <<< "$variant"
+        name="sampler_flags_${label}_$dtype"
+        XLA_FLAGS="${XLA_FLAGS:-} $flags" run_step "$name" "$LIMIT" -m benchmarks.sampler \
+            --preset="$PRESET" --conv_impl="$conv" --dtypes="$dtype" --batch_sizes="$BATCHES" \
             --samplers=ddpm --act_samplers= --repeats=3 --out="$OUT/$name.json"
     done
 done

@@ -541,8 +541,9 @@ def test_exclusive_device_makes_a_second_holder_wait(tmp_path):
 
 
 def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
-    """gpu_sampler_flags.sh at CPU size: the reference row (no extra flags) is measured and
-    packed with the others' logs; a GPU-only flag may fail its own step only."""
+    """gpu_sampler_flags.sh at CPU size: the reference row (no extra flags) and the shift
+    convolutions' row are measured and packed with the others' logs; a GPU-only flag may fail
+    its own step only."""
     import os
     import subprocess
     import sys
@@ -559,5 +560,7 @@ def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
     with tarfile.open(out / "sampler_flags.tar.gz") as archive:
         names = archive.getnames()
         record = json.load(archive.extractfile("sampler_flags_reference_float32.json"))
+        shift = json.load(archive.extractfile("sampler_flags_shift_float32.json"))
     assert "sampler_flags_reference_float32.log" in names
     assert [row["batch"] for row in record["plans"]] == [2]
+    assert (record["options"]["conv_impl"], shift["options"]["conv_impl"]) == ("matmul", "shift")
