@@ -26,6 +26,8 @@ from benchmarks import common
 from dstacks_jax.configs import StackConfig
 from dstacks_jax.data.normalizers import fit_data_normalizers
 from dstacks_jax.modules import Context, make_module
+from dstacks_jax.modules.base import dtype_from_name
+from dstacks_jax.nets.conv import resolve_conv_impl
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.testing import synthetic_episodes
 
@@ -114,8 +116,10 @@ def plan_rows(ceilings: dict, key: jax.Array) -> list[dict[str, Any]]:
                 floor = plan_floor(ceilings, cfg, batch, param_bytes)
                 timing = bench_plan(cfg, params, batch, jax.random.fold_in(key, batch), repeats,
                                     warmup)
+                conv = resolve_conv_impl(cfg.observation.unet.conv_impl,
+                                         dtype=dtype_from_name(dtype))
                 rows.append(dict(
-                    dtype=dtype, sampler=method, batch=batch,
+                    dtype=dtype, sampler=method, batch=batch, conv_impl=conv,
                     latency_ms=1e3 * timing.median_s, min_ms=1e3 * timing.min_s,
                     max_ms=1e3 * timing.max_s, plans_per_s=batch / timing.median_s,
                     floor_ms=1e3 * floor["floor_s"],

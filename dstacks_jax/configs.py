@@ -31,8 +31,8 @@ class UnetConfig:
     dim_mults: tuple[int, ...] = (1, 4, 8)
     kernel_size: int = 5
     # "xla": lax convolutions (cuDNN / Eigen); "matmul": im2col GEMMs; "shift": one GEMM over all
-    # taps then a shifted sum (nets/conv.py); "auto": the measured-faster one per platform
-    # (matmul on GPU, xla elsewhere). Same parameters.
+    # taps then a shifted sum (nets/conv.py); "auto": the measured-faster one per platform and
+    # compute dtype (on GPU matmul in float32, shift in bf16; xla elsewhere). Same parameters.
     conv_impl: str = "auto"
 
 

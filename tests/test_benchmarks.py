@@ -10,6 +10,7 @@ import pytest
 from absl import flags
 
 from benchmarks import common, sampler, train
+from dstacks_jax.nets.conv import resolve_conv_impl
 
 FLAGS = flags.FLAGS
 
@@ -69,6 +70,8 @@ def test_sampler_main_records_every_combination(tmp_path, parse_flags):
         _check_timing(row["timing"], where)
         assert row["denoising_steps"] == 2
         assert row["forward_batch"] == 4  # guidance: conditional + unconditional in one forward
+        # "auto" resolved as the module resolves it (on this CPU: lax convolutions).
+        assert row["conv_impl"] == resolve_conv_impl("auto", dtype=jnp.dtype(row["dtype"]))
         assert row["plans_per_s"] == pytest.approx(2 / (row["latency_ms"] / 1e3))
     (act,) = record["act"]
     assert (act["sampler"], act["batch"]) == ("ddim2", 3)

@@ -442,6 +442,9 @@ def test_auto_conv_impl_is_the_gemm_form_on_gpu_only():
 
     # Measured on an H200: GEMM convolutions 4.1x faster at batch 15; on XLA:CPU slower.
     assert resolve_conv_impl("auto", platform="gpu") == "matmul"
+    assert resolve_conv_impl("auto", platform="gpu", dtype=jnp.float32) == "matmul"
+    assert resolve_conv_impl("auto", platform="gpu", dtype=jnp.bfloat16) == "shift"
+    assert resolve_conv_impl("auto", platform="cpu", dtype=jnp.bfloat16) == "xla"
     assert resolve_conv_impl("auto", platform="cpu") == "xla"
     assert resolve_conv_impl("auto", platform="tpu") == "xla"
     assert resolve_conv_impl("auto") == resolve_conv_impl("auto", jax.default_backend())

@@ -31,10 +31,10 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
                             goal_dim: int) -> SequenceDiffusion:
     """Builds init / loss / sample for a diffusion model over [B, length, channels]."""
     dcfg = cfg.diffusion
+    dtype = dtype_from_name(cfg.compute_dtype)
     net = TemporalUnet(out_dim=channels, dim=cfg.unet.dim, dim_mults=tuple(cfg.unet.dim_mults),
                        kernel_size=cfg.unet.kernel_size, cond_dim=goal_dim,
-                       conv_impl=resolve_conv_impl(cfg.unet.conv_impl),
-                       dtype=dtype_from_name(cfg.compute_dtype))
+                       conv_impl=resolve_conv_impl(cfg.unet.conv_impl, dtype=dtype), dtype=dtype)
     padded = pad_length(length, 2 ** (len(cfg.unet.dim_mults) - 1))
     schedule = make_schedule(dcfg.schedule, dcfg.num_steps)
 

@@ -6,7 +6,8 @@ with cuDNN convolutions and 213.5 ms as im2col GEMMs; at batch 1, 266 ms vs 96 m
 (results/bench/sampler_*_h200.json, 2026-12-13). A stack of shifted copies followed by one `dot`
 is a plain GEMM, which runs on the TF32 tensor cores. On XLA:CPU the GEMM form measured slower
 (U-Net dim 16 train step 1.9 s vs 0.8 s under load). So "auto" means "matmul" on GPU and "xla"
-elsewhere (TPU: not measured; lax convolutions are its native form).
+elsewhere (TPU: not measured; lax convolutions are its native form); with bf16 compute, "shift"
+on GPU (below).
 
 "shift" computes a stride-1 convolution the other way round: one GEMM of the unpadded input with
 all K taps' weights side by side ([B*L, C] x [C, K*F]), then a shifted sum of the K output
@@ -15,7 +16,9 @@ Mish, the step projection) into the GEMM, and the shifted sum into what reads th
 H100 the im2col copies and the normalisations are separate kernels, about 5 per conv block at
 batch 1 (results/bench/SUMMARY.md, sixth session). Strided convolutions stay im2col. On an H100
 (DDPM-200 plan, same call) it was 5% faster than "matmul" at batch 15 and 14% slower at batch 1
-(sampler_conv_{matmul,shift}_h100.json), so "auto" stays "matmul".
+(sampler_conv_{matmul,shift}_h100.json), so in float32 "auto" stays "matmul". With bf16 compute
+it is faster at both: 143.1 vs 177.0 ms at batch 15, 91.5 vs 104.0 ms at batch 1 (H100, same
+call, sampler_flags_{shift,reference}_bfloat16_h100.json), so there "auto" means "shift".
 
 Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
 so checkpoints move between `conv_impl="xla"`, `"matmul"` and `"shift"` unchanged. Their
@@ -35,12 +38,15 @@ from dstacks_jax.nets.bias import add_bias
 CONV_IMPLS = ("xla", "matmul", "shift")
 
 
-def resolve_conv_impl(name: str, platform: str | None = None) -> str:
-    """"auto" -> "matmul" on GPU, "xla" on other platforms (module docstring); `platform`
-    defaults to JAX's default backend ("cpu", "gpu", "tpu")."""
+def resolve_conv_impl(name: str, platform: str | None = None, dtype: Any = jnp.float32) -> str:
+    """"auto" -> on GPU "shift" for a 16-bit compute `dtype` and "matmul" otherwise, "xla" on
+    other platforms (module docstring); `platform` defaults to JAX's default backend ("cpu",
+    "gpu", "tpu")."""
     if name == "auto":
         platform = jax.default_backend() if platform is None else platform
-        return "matmul" if platform in ("gpu", "cuda", "rocm") else "xla"
+        if platform not in ("gpu", "cuda", "rocm"):
+            return "xla"
+        return "shift" if jnp.dtype(dtype).itemsize == 2 else "matmul"
     if name not in CONV_IMPLS:
         raise ValueError(f"conv_impl: expected 'auto' or one of {CONV_IMPLS}, got {name!r}")
     return name
