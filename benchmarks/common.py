@@ -33,7 +33,7 @@ import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from dstacks_jax.configs import (DiffusionConfig, ModuleConfig, StackConfig, TransformerConfig,
                                  UnetConfig)
@@ -153,6 +153,17 @@ def apply_matmul_precision() -> str:
     if FLAGS.matmul_precision is not None:
         jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
     return str(jax.config.jax_default_matmul_precision or "default")
+
+
+def start_main(argv) -> str:
+    """The opening of every benchmark's main: --out required, --matmul_precision applied, the
+    device printed. Returns the matmul precision in force."""
+    del argv
+    if not FLAGS.out:
+        raise app.UsageError("--out is required")
+    precision = apply_matmul_precision()
+    print(f"device: {device_info()}  matmul precision: {precision}")
+    return precision
 
 
 # ---------------------------------------------------------------------------------------------

@@ -146,12 +146,8 @@ def eval_row(params: Any, normalizers, env, method: str, episodes: int, max_step
 
 
 def main(argv) -> None:
-    del argv
-    if not FLAGS.out:
-        raise app.UsageError("--out is required")
-    precision = common.apply_matmul_precision()
+    precision = common.start_main(argv)
     key = jax.random.PRNGKey(0)
-    print(f"device: {common.device_info()}  matmul precision: {precision}")
     env = make(eval_option("eval_env"))
     base = common.stack_config()
     if (base.obs_dim, base.act_dim) != (env.observation_size, env.action_size):

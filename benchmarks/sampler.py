@@ -217,15 +217,11 @@ def act_rows(ceilings: dict, key: jax.Array) -> list[dict[str, Any]]:
 
 
 def main(argv) -> None:
-    del argv
-    if not FLAGS.out:
-        raise app.UsageError("--out is required")
-    precision = common.apply_matmul_precision()
+    precision = common.start_main(argv)
     key = jax.random.PRNGKey(0)
     repeats = common.option("repeats")
     ceilings = common.measure_ceilings(common.option("matmul_size"), common.option("copy_mb"),
                                        repeats)
-    print(f"device: {common.device_info()}  matmul precision: {precision}")
     print(common.format_ceilings(ceilings))
     base = common.stack_config()
     unet = common.unet_forward_cost(base, 1)

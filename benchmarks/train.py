@@ -229,12 +229,8 @@ def multi_device_rows(stack: DecisionStack, tcfg: TrainConfig, dataset: Windowed
 
 
 def main(argv) -> None:
-    del argv
-    if not FLAGS.out:
-        raise app.UsageError("--out is required")
-    precision = common.apply_matmul_precision()
+    precision = common.start_main(argv)
     key = jax.random.PRNGKey(0)
-    print(f"device: {common.device_info()}  matmul precision: {precision}")
     start = time.perf_counter()
     cfg = common.stack_config(dtype=common.option("train_dtype"), all_modules_dtype=True)
     dataset = make_dataset(cfg)

@@ -52,6 +52,16 @@ def _check_record(record, script):
     _positive_finite(record["ceilings"]["copy_bytes_per_s"], "copy")
 
 
+@pytest.mark.parametrize("script", [sampler, train])
+def test_benchmark_main_needs_out(parse_flags, script):
+    """Every benchmark refuses to run (and measure for minutes) without a record to write."""
+    from absl import app
+
+    parse_flags(SMALL)
+    with pytest.raises(app.UsageError, match="--out"):
+        script.main([])
+
+
 def test_sampler_main_records_every_combination(tmp_path, parse_flags):
     out = tmp_path / "sampler.json"
     parse_flags(SMALL + [f"--out={out}", "--batch_sizes=2", "--samplers=ddim2,warm2",
