@@ -164,7 +164,9 @@ def make_module_update(module: Module, cfg: OptimizerConfig) -> Callable:
         # barrier XLA fused the concatenation of the gradient leaves into the check's reduction
         # as well: on an H100 the U-Net's 60M gradients were concatenated twice and reduced from
         # 51 separate buffers, 1.07 ms per step for work of ~0.3 ms (results/bench/SUMMARY.md,
-        # ninth session).
+        # ninth session). With it the check is one 84 us reduction, but XLA still builds the
+        # vector in two nested concatenations and runs Adam in two passes over the moments
+        # (tenth session); the barrier's own share of that step's gain is not yet measured.
         flat_grads = jax.lax.optimization_barrier(flat_grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(jnp.vdot(flat_grads, flat_grads))
         flat_updates, opt_state = optimizer.update(flat_grads, state.opt_state)
