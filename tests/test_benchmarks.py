@@ -10,6 +10,7 @@ import pytest
 from absl import flags
 
 from benchmarks import common, sampler, train
+from benchmarks import evaluate as bench_evaluate
 from dstacks_jax.nets.conv import resolve_conv_impl
 
 FLAGS = flags.FLAGS
@@ -52,7 +53,7 @@ def _check_record(record, script):
     _positive_finite(record["ceilings"]["copy_bytes_per_s"], "copy")
 
 
-@pytest.mark.parametrize("script", [sampler, train])
+@pytest.mark.parametrize("script", [sampler, train, bench_evaluate])
 def test_benchmark_main_needs_out(parse_flags, script):
     """Every benchmark refuses to run (and measure for minutes) without a record to write."""
     from absl import app
