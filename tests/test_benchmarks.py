@@ -554,6 +554,34 @@ def test_exclusive_device_makes_a_second_holder_wait(tmp_path):
         pass
 
 
+def test_gpu_large_batches_runs_its_rows_at_tiny_size(tmp_path):
+    """gpu_large_batches.sh at CPU size: the train rows at its batches and both sampler rows
+    (shift and matmul convolutions, bf16) are written, and the logs are packed in one tar."""
+    import os
+    import subprocess
+    import sys
+    import tarfile
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = tmp_path / "out"
+    env = dict(os.environ, PRESET="tiny", TRAIN_BATCHES="4,8", SAMPLER_BATCH="2", OUT=str(out),
+               TRAIN_LIMIT="400", SAMPLER_LIMIT="300",
+               PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    env.pop("XLA_FLAGS", None)
+    result = subprocess.run(["bash", "benchmarks/gpu_large_batches.sh"], cwd=root, env=env,
+                            capture_output=True, text=True, timeout=900)
+    assert result.stdout.count("exit 0") == 3, result.stdout[-3000:]
+    train = json.loads((out / "train_large.json").read_text())
+    assert [row["batch"] for row in train["rows"]] == [4, 8]
+    for conv in ("shift", "matmul"):
+        record = json.loads((out / f"sampler_b256_{conv}.json").read_text())
+        assert [row["batch"] for row in record["plans"]] == [2]
+        assert record["options"]["conv_impl"] == conv
+    with tarfile.open(out / "large_batches_logs.tar.gz") as archive:
+        assert sorted(archive.getnames()) == ["sampler_b256_matmul.log", "sampler_b256_shift.log",
+                                              "train_large.log"]
+
+
 def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
     """gpu_sampler_flags.sh at CPU size: the reference row (no extra flags) and the shift
     convolutions' row are measured and packed with the others' logs; a GPU-only flag may fail
