@@ -611,3 +611,19 @@ def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
     assert "sampler_flags_reference_float32.log" in names
     assert [row["batch"] for row in record["plans"]] == [2]
     assert (record["options"]["conv_impl"], shift["options"]["conv_impl"]) == ("matmul", "shift")
+
+
+def test_ab_patches_apply_to_this_tree():
+    """Each candidate in benchmarks/ab/ (a change waiting for its GPU A/B) still applies to the
+    library and tests as they are, so the A/B it describes measures this tree plus that change."""
+    import glob
+    import os
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    patches = sorted(glob.glob(os.path.join(root, "benchmarks", "ab", "*.patch")))
+    assert patches
+    for patch in patches:
+        result = subprocess.run(["git", "apply", "--check", patch], cwd=root,
+                                capture_output=True, text=True)
+        assert result.returncode == 0, (patch, result.stderr)
