@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One device-tool call (< 10 minutes): the two large-batch measurements issue 6 still lacked.
-#   train_large:  the fused train step at paper size, batches $TRAIN_BATCHES (default 256,1024;
+# One device-tool call (< 10 minutes): the measurements issue 6 still lacked.
+#   train_large:  the fused train step at paper size, batches $TRAIN_BATCHES (default 1024,256;
 #                 256 is the card's reference for "the largest batch that helps"), 10 steps per
 #                 call, as gpu_train_session.sh times it
 #   sampler_bf16_shift: the observation plan (DDPM-200 with guidance, bf16 compute) with the
@@ -9,25 +9,26 @@
 #   sampler_bf16_matmul: the same with im2col GEMMs at batch 256 (212 plans/s in session 7)
 #   sampler_f32:  float32 (TF32 GEMMs, the default) at batches $F32_BATCHES (default 15,64,1024)
 #                 with DDPM-200, DDIM-10 and DDIM-50 (DDIM-20 and warm starts are measured)
-# One process per row, one after another; every JSON is written as its rows finish.
+# One process per row, one after another, the short sampler rows first (a call cut short keeps
+# them); every JSON is written as its rows finish.
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_large_batches.sh
 # PRESET=tiny with small batches runs it at CPU size (its test).
 set -u
 PRESET=${PRESET:-paper}
 source benchmarks/device_call_setup.sh results/bench
-run_step train_large "${TRAIN_LIMIT:-280}" -m benchmarks.train --preset="$PRESET" --repeats=3 \
-    --nosequential --steps_per_call=10 --pipeline_calls=3 \
-    --train_batch_sizes="${TRAIN_BATCHES:-256,1024}" --out="$OUT/train_large.json"
 sampler() {  # sampler NAME LIMIT ARGS...: one observation-plan process, no whole-stack rows
     run_step "$1" "$2" -m benchmarks.sampler --preset="$PRESET" --act_samplers= --repeats=3 \
         "${@:3}" --out="$OUT/$1.json"
 }
-sampler sampler_bf16_shift "${SAMPLER_LIMIT:-100}" --conv_impl=shift --dtypes=bfloat16 \
+sampler sampler_bf16_shift "${SAMPLER_LIMIT:-150}" --conv_impl=shift --dtypes=bfloat16 \
     --batch_sizes="${BF16_BATCHES:-64,256,1024}" --samplers=ddpm
 sampler sampler_bf16_matmul "${SAMPLER_LIMIT:-60}" --conv_impl=matmul --dtypes=bfloat16 \
     --batch_sizes="${BF16_MATMUL_BATCHES:-256}" --samplers=ddpm
 sampler sampler_f32 "${SAMPLER_LIMIT:-130}" --dtypes=float32 \
     --batch_sizes="${F32_BATCHES:-15,64,1024}" --samplers="${F32_SAMPLERS:-ddpm,ddim10,ddim50}"
+run_step train_large "${TRAIN_LIMIT:-250}" -m benchmarks.train --preset="$PRESET" --repeats=3 \
+    --nosequential --steps_per_call=10 --pipeline_calls=3 \
+    --train_batch_sizes="${TRAIN_BATCHES:-1024,256}" --out="$OUT/train_large.json"
 # At most 8 files come back: the logs go in one tar beside the JSON records.
 (cd "$OUT" && tar czf large_batches_logs.tar.gz *.log && rm -f *.log)
 ls -la "$OUT"
