@@ -1,8 +1,10 @@
 """The benchmark scripts run end to end at tiny sizes and record sane numbers; the timing helpers
 catch recompilation."""
 
+import glob
 import json
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -613,17 +615,17 @@ def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
     assert (record["options"]["conv_impl"], shift["options"]["conv_impl"]) == ("matmul", "shift")
 
 
-def test_ab_patches_apply_to_this_tree():
-    """Each candidate in benchmarks/ab/ (a change waiting for its GPU A/B) still applies to the
-    library and tests as they are, so the A/B it describes measures this tree plus that change."""
-    import glob
-    import os
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_AB_PATCHES = sorted(glob.glob(os.path.join(_ROOT, "benchmarks", "ab", "*.patch")))
+
+
+@pytest.mark.parametrize("patch", _AB_PATCHES, ids=os.path.basename)
+def test_ab_patch_applies_to_this_tree(patch):
+    """A candidate in benchmarks/ab/ (a change waiting for its GPU A/B) still applies to the
+    library and tests as they are, so the A/B it describes measures this tree plus that change.
+    (Landing one applies it and removes the file.)"""
     import subprocess
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    patches = sorted(glob.glob(os.path.join(root, "benchmarks", "ab", "*.patch")))
-    assert patches
-    for patch in patches:
-        result = subprocess.run(["git", "apply", "--check", patch], cwd=root,
-                                capture_output=True, text=True)
-        assert result.returncode == 0, (patch, result.stderr)
+    result = subprocess.run(["git", "apply", "--check", patch], cwd=_ROOT, capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stderr
