@@ -15,6 +15,8 @@ from benchmarks import common, sampler, train
 from benchmarks import evaluate as bench_evaluate
 from dstacks_jax.nets.conv import resolve_conv_impl
 
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 FLAGS = flags.FLAGS
 
 SMALL = ["--preset=tiny", "--repeats=2", "--matmul_size=64", "--copy_mb=1", "--diffusion_steps=4"]
@@ -560,19 +562,17 @@ def test_gpu_large_batches_runs_its_rows_at_tiny_size(tmp_path):
     """gpu_large_batches.sh at CPU size: the train rows at its batches and the three sampler
     processes (bf16 shift and matmul convolutions, float32 with DDIM) write their rows, and the
     logs are packed in one tar."""
-    import os
     import subprocess
     import sys
     import tarfile
 
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = tmp_path / "out"
     env = dict(os.environ, PRESET="tiny", TRAIN_BATCHES="4,8", BF16_BATCHES="2,3",
                BF16_MATMUL_BATCHES="2", F32_BATCHES="2", F32_SAMPLERS="ddpm,ddim3", OUT=str(out),
                TRAIN_LIMIT="400", SAMPLER_LIMIT="300",
                PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
     env.pop("XLA_FLAGS", None)
-    result = subprocess.run(["bash", "benchmarks/gpu_large_batches.sh"], cwd=root, env=env,
+    result = subprocess.run(["bash", "benchmarks/gpu_large_batches.sh"], cwd=_ROOT, env=env,
                             capture_output=True, text=True, timeout=900)
     assert result.stdout.count("exit 0") == 4, result.stdout[-3000:]
     train = json.loads((out / "train_large.json").read_text())
@@ -615,7 +615,6 @@ def test_gpu_sampler_flags_runs_its_reference_at_tiny_size(tmp_path):
     assert (record["options"]["conv_impl"], shift["options"]["conv_impl"]) == ("matmul", "shift")
 
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _AB_PATCHES = sorted(glob.glob(os.path.join(_ROOT, "benchmarks", "ab", "*.patch")))
 
 
