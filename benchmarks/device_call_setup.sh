@@ -5,6 +5,8 @@
 # card in $OUT/gpu.txt. `install_carried_wheels LOG` installs the wheels carried in .whl/ (the
 # device machine has no package index) into /tmp/site and puts them on PYTHONPATH.
 # `run_step NAME TIMEOUT ARGS...` runs one `python3 ARGS` under a time limit (XLA_FLAGS trimmed).
+# `step NAME TIMEOUT ARGS...` is run_step with `--preset=$PRESET --out=$OUT/NAME.json` added,
+# skipped when NAME is a word of $SKIP.
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 OUT=${OUT:-$1}
 mkdir -p "$OUT"
@@ -25,4 +27,9 @@ run_step() {  # run_step NAME TIMEOUT ARGS...: its log in $OUT/NAME.log; prints 
     local xla_flags; read -r xla_flags <<< "${XLA_FLAGS:-}"
     XLA_FLAGS="$xla_flags" timeout "$limit" python3 "$@" > "$OUT/$name.log" 2>&1
     echo "exit $?"; grep -v "^\s*$" "$OUT/$name.log" | grep -iv "warn\|warp\|libtpu" | tail -20
+}
+
+step() {  # step NAME TIMEOUT ARGS...: run_step with the script's $PRESET and $OUT/NAME.json
+    [[ " ${SKIP:-} " == *" $1 "* ]] && { echo "=== $1 skipped"; return; }
+    run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
 }

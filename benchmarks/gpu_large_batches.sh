@@ -17,8 +17,7 @@ set -u
 PRESET=${PRESET:-paper}
 source benchmarks/device_call_setup.sh results/bench
 sampler() {  # sampler NAME LIMIT ARGS...: one observation-plan process, no whole-stack rows
-    run_step "$1" "$2" -m benchmarks.sampler --preset="$PRESET" --act_samplers= --repeats=3 \
-        "${@:3}" --out="$OUT/$1.json"
+    step "$1" "$2" -m benchmarks.sampler --act_samplers= --repeats=3 "${@:3}"
 }
 sampler sampler_bf16_shift "${SAMPLER_LIMIT:-150}" --conv_impl=shift --dtypes=bfloat16 \
     --batch_sizes="${BF16_BATCHES:-64,256,1024}" --samplers=ddpm
@@ -26,9 +25,8 @@ sampler sampler_bf16_matmul "${SAMPLER_LIMIT:-60}" --conv_impl=matmul --dtypes=b
     --batch_sizes="${BF16_MATMUL_BATCHES:-256}" --samplers=ddpm
 sampler sampler_f32 "${SAMPLER_LIMIT:-130}" --dtypes=float32 \
     --batch_sizes="${F32_BATCHES:-15,64,1024}" --samplers="${F32_SAMPLERS:-ddpm,ddim10,ddim50}"
-run_step train_large "${TRAIN_LIMIT:-250}" -m benchmarks.train --preset="$PRESET" --repeats=3 \
-    --nosequential --steps_per_call=10 --pipeline_calls=3 \
-    --train_batch_sizes="${TRAIN_BATCHES:-1024,256}" --out="$OUT/train_large.json"
+step train_large "${TRAIN_LIMIT:-250}" -m benchmarks.train --repeats=3 --nosequential \
+    --steps_per_call=10 --pipeline_calls=3 --train_batch_sizes="${TRAIN_BATCHES:-1024,256}"
 # At most 8 files come back: the logs go in one tar beside the JSON records.
 (cd "$OUT" && tar czf large_batches_logs.tar.gz *.log && rm -f *.log)
 ls -la "$OUT"

@@ -4,15 +4,13 @@
 # evaluation episodes/s for 1,024 and 4,096 seeds on one GPU vs sharded over all, with scaling.
 # JSON (rewritten after every row) and logs land in $OUT.
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_multi.sh
-# PRESET=tiny (with XLA_FLAGS=--xla_force_host_platform_device_count=4 on a CPU) smoke-tests it.
+# PRESET=tiny WARM=warm3 (with XLA_FLAGS=--xla_force_host_platform_device_count=4 on a CPU)
+# smoke-tests it.
 set -u
 PRESET=${PRESET:-paper}
 WARM=${WARM:-warm20}
 source benchmarks/device_call_setup.sh results/bench
 install_carried_wheels /tmp/pip.log
-step() {  # step NAME TIMEOUT ARGS...: run_step with this script's preset and $OUT/NAME.json
-    run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
-}
 step train_multi 270 -m benchmarks.train --train_batch_sizes=32,256 --train_devices=1,all \
     --repeats=5
 step evaluate_multi 270 -m benchmarks.evaluate --eval_samplers="$WARM:50" --eval_devices=1,all \

@@ -7,9 +7,6 @@
 set -u
 PRESET=${PRESET:-paper}  # tiny: also FAST=ddpm,ddim5,warm3 FAST_ACT=ddpm,warm3
 source benchmarks/device_call_setup.sh results/bench
-step() {  # step NAME TIMEOUT ARGS...: run_step with this script's preset and $OUT/NAME.json
-    run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
-}
 step sampler_xla_f32 90 -m benchmarks.sampler --conv_impl=xla --dtypes=float32 \
     --batch_sizes=1,15 --samplers=ddpm --act_samplers= --repeats=3
 step sampler_matmul_f32 170 -m benchmarks.sampler --conv_impl=matmul --dtypes=float32 \

@@ -15,10 +15,6 @@ WARM=${WARM:-warm20}
 SKIP=${SKIP:-}
 source benchmarks/device_call_setup.sh results/bench
 skipped() { [[ " $SKIP " == *" $1 "* ]]; }
-step() {  # step NAME TIMEOUT ARGS...: run_step with this script's preset and $OUT/NAME.json
-    skipped "$1" && { echo "=== $1 skipped"; return; }
-    run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
-}
 trace_plan() {  # trace_plan BATCH: a traced 5-step plan and its per-kernel summary
     skipped "trace_plan_b$1" && { echo "=== trace_plan_b$1 skipped"; return; }
     run_step "trace_plan_b$1" 80 -m benchmarks.profile_plan --preset="$PRESET" \
