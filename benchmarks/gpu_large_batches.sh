@@ -13,6 +13,7 @@
 # them); every JSON is written as its rows finish.
 # Usage on the GPU machine, from the repository root:  bash benchmarks/gpu_large_batches.sh
 # PRESET=tiny with small batches runs it at CPU size (its test).
+# SKIP="sampler_f32 train_large" (say) leaves those rows out, for a call with less device time.
 set -u
 PRESET=${PRESET:-paper}
 source benchmarks/device_call_setup.sh results/bench
