@@ -6,7 +6,7 @@
 # device machine has no package index) into /tmp/site and puts them on PYTHONPATH.
 # `run_step NAME TIMEOUT ARGS...` runs one `python3 ARGS` under a time limit (XLA_FLAGS trimmed).
 # `step NAME TIMEOUT ARGS...` is run_step with `--preset=$PRESET --out=$OUT/NAME.json` added,
-# skipped when NAME is a word of $SKIP.
+# skipped when NAME is a word of $SKIP (`skipped NAME` tests that).
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 OUT=${OUT:-$1}
 mkdir -p "$OUT"
@@ -29,7 +29,9 @@ run_step() {  # run_step NAME TIMEOUT ARGS...: its log in $OUT/NAME.log; prints 
     echo "exit $?"; grep -v "^\s*$" "$OUT/$name.log" | grep -iv "warn\|warp\|libtpu" | tail -20
 }
 
+skipped() { [[ " ${SKIP:-} " == *" $1 "* ]]; }  # skipped NAME: is NAME a word of $SKIP?
+
 step() {  # step NAME TIMEOUT ARGS...: run_step with the script's $PRESET and $OUT/NAME.json
-    [[ " ${SKIP:-} " == *" $1 "* ]] && { echo "=== $1 skipped"; return; }
+    skipped "$1" && { echo "=== $1 skipped"; return; }
     run_step "$1" "$2" "${@:3}" --preset="$PRESET" --out="$OUT/$1.json"
 }

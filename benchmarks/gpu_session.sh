@@ -12,9 +12,7 @@ set -u
 PRESET=${PRESET:-paper}  # tiny (a CPU smoke test of this script): also WARM=warm3
 WARM=${WARM:-warm20}
 # SKIP="sampler_act train" (say) leaves those steps out, for a call with less device time left.
-SKIP=${SKIP:-}
 source benchmarks/device_call_setup.sh results/bench
-skipped() { [[ " $SKIP " == *" $1 "* ]]; }
 trace_plan() {  # trace_plan BATCH: a traced 5-step plan and its per-kernel summary
     skipped "trace_plan_b$1" && { echo "=== trace_plan_b$1 skipped"; return; }
     run_step "trace_plan_b$1" 80 -m benchmarks.profile_plan --preset="$PRESET" \
