@@ -559,27 +559,29 @@ def test_exclusive_device_makes_a_second_holder_wait(tmp_path):
 
 
 def test_gpu_large_batches_runs_its_rows_at_tiny_size(tmp_path):
-    """gpu_large_batches.sh at CPU size: the train rows at its batches and the three sampler
-    processes (bf16 shift and matmul convolutions, float32 with DDIM) write their rows, and the
-    logs are packed in one tar."""
+    """gpu_large_batches.sh at CPU size: the train rows at its batches and the four sampler
+    processes (bf16 shift and matmul convolutions, float32 with DDIM, float32 without command
+    buffers) write their rows, and the logs are packed in one tar."""
     import subprocess
     import sys
     import tarfile
 
     out = tmp_path / "out"
     env = dict(os.environ, PRESET="tiny", TRAIN_BATCHES="4,8", BF16_BATCHES="2,3",
-               BF16_MATMUL_BATCHES="2", F32_BATCHES="2", F32_SAMPLERS="ddpm,ddim3", OUT=str(out),
+               BF16_MATMUL_BATCHES="2", F32_BATCHES="2", F32_SAMPLERS="ddpm,ddim3", NO_GRAPHS_BATCHES="2",
+               NO_GRAPHS_SAMPLERS="ddim2", OUT=str(out),
                TRAIN_LIMIT="400", SAMPLER_LIMIT="300",
                PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
     env.pop("XLA_FLAGS", None)
     result = subprocess.run(["bash", "benchmarks/gpu_large_batches.sh"], cwd=_ROOT, env=env,
                             capture_output=True, text=True, timeout=900)
-    assert result.stdout.count("exit 0") == 4, result.stdout[-3000:]
+    assert result.stdout.count("exit 0") == 5, result.stdout[-3000:]
     train = json.loads((out / "train_large.json").read_text())
     assert [row["batch"] for row in train["rows"]] == [4, 8]
     expected = {"sampler_bf16_shift": ("shift", [(2, "ddpm"), (3, "ddpm")]),
                 "sampler_bf16_matmul": ("matmul", [(2, "ddpm")]),
-                "sampler_f32": ("auto", [(2, "ddpm"), (2, "ddim3")])}
+                "sampler_f32": ("auto", [(2, "ddpm"), (2, "ddim3")]),
+                "sampler_f32_no_graphs": ("auto", [(2, "ddim2")])}
     for name, (conv, rows) in expected.items():
         record = json.loads((out / f"{name}.json").read_text())
         assert [(row["batch"], row["sampler"]) for row in record["plans"]] == rows, name
