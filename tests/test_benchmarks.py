@@ -568,8 +568,8 @@ def test_gpu_large_batches_runs_its_rows_at_tiny_size(tmp_path):
 
     out = tmp_path / "out"
     env = dict(os.environ, PRESET="tiny", TRAIN_BATCHES="4,8", BF16_BATCHES="2,3",
-               BF16_MATMUL_BATCHES="2", F32_BATCHES="2", F32_SAMPLERS="ddpm,ddim3", NO_GRAPHS_BATCHES="2",
-               NO_GRAPHS_SAMPLERS="ddim2", OUT=str(out),
+               BF16_MATMUL_BATCHES="2", F32_BATCHES="2", F32_SAMPLERS="ddpm,ddim3",
+               NO_GRAPHS_BATCHES="2", NO_GRAPHS_SAMPLERS="ddim2", OUT=str(out),
                TRAIN_LIMIT="400", SAMPLER_LIMIT="300",
                PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
     env.pop("XLA_FLAGS", None)
@@ -586,6 +586,8 @@ def test_gpu_large_batches_runs_its_rows_at_tiny_size(tmp_path):
         record = json.loads((out / f"{name}.json").read_text())
         assert [(row["batch"], row["sampler"]) for row in record["plans"]] == rows, name
         assert record["options"]["conv_impl"] == conv, name
+        graphs_off = "--xla_gpu_enable_command_buffer=" in record["xla_flags"].split()
+        assert graphs_off == (name == "sampler_f32_no_graphs"), (name, record["xla_flags"])
     with tarfile.open(out / "large_batches_logs.tar.gz") as archive:
         assert sorted(archive.getnames()) == [f"{name}.log" for name in sorted(
             ["train_large", *expected])]
