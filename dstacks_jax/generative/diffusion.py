@@ -294,18 +294,20 @@ def _ddpm_loop(denoise_fn, schedule, x, levels: np.ndarray, key, g: _Guide) -> j
     """Ancestral DDPM steps over the descending static integer levels [N] (ending at 0), one
     scan."""
     guided = _bind_denoiser(denoise_fn, g, x.shape[0], levels)
-
-    def step(x, k):
-        x0, _ = _denoised(guided, schedule, x, k, g)
-        mean = schedule.posterior_mean_coef1[k] * x0 + schedule.posterior_mean_coef2[k] * x
-        # No noise at the last step (k = 0): its posterior variance is zero.
-        std = jnp.where(k > 0, jnp.exp(0.5 * schedule.posterior_log_variance_clipped[k]), 0.0)
-        noise = jax.random.normal(jax.random.fold_in(key, k), x.shape, x.dtype)
-        x = mean + std * _scale(g.temperature, x, "temperature") * noise
-        return apply_inpaint(x, g.inpaint), None
-
+    step = lambda x, k: (_ddpm_step(guided, schedule, x, k, key, g), None)
     x, _ = jax.lax.scan(step, x, jnp.asarray(levels))
     return x
+
+
+def _ddpm_step(guided: GuidedFn, schedule: DiffusionSchedule, x, k, key, g: _Guide) -> jax.Array:
+    """One ancestral step from scalar level k to k - 1 (inpainted)."""
+    x0, _ = _denoised(guided, schedule, x, k, g)
+    mean = schedule.posterior_mean_coef1[k] * x0 + schedule.posterior_mean_coef2[k] * x
+    # No noise at the last step (k = 0): its posterior variance is zero.
+    std = jnp.where(k > 0, jnp.exp(0.5 * schedule.posterior_log_variance_clipped[k]), 0.0)
+    noise = jax.random.normal(jax.random.fold_in(key, k), x.shape, x.dtype)
+    x = mean + std * _scale(g.temperature, x, "temperature") * noise
+    return apply_inpaint(x, g.inpaint)
 
 
 def _ddim_loop(denoise_fn, schedule, x, levels: np.ndarray, prev_levels: np.ndarray, key,
@@ -493,3 +495,62 @@ def warm_start_sample(
         return _ddpm_loop(denoise_fn, schedule, x, levels, loop_key, g)
     steps = start_step if num_sample_steps is None else num_sample_steps
     return _ddim_from(denoise_fn, schedule, x, ddim_levels(start_step, steps), loop_key, g, eta)
+
+
+# --------------------------------------------------------------------------------------------
+# Value guidance (Diffuser)
+# --------------------------------------------------------------------------------------------
+
+ValueFn = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+def value_guided_ddpm_sample(
+    denoise_fn: DenoiseFn | StagedDenoiser,
+    schedule: DiffusionSchedule,
+    key: jax.Array,
+    *,
+    shape: tuple[int, int, int],
+    value_fn: ValueFn,
+    guide_scale: float | jax.Array,
+    num_guide_steps: int = 2,
+    stop_grad_below: int = 0,
+    scale_grad_by_variance: bool = True,
+    cond: jax.Array | None = None,
+    inpaint: Inpaint | None = None,
+    temperature: float | jax.Array = 1.0,
+    clip_denoised: bool = True,
+    predict_epsilon: bool = True,
+) -> tuple[jax.Array, jax.Array]:
+    """Ancestral DDPM sampling steered up the gradient of a value function (Janner et al. 2022)
+    -> (x0: [B, H, C], value_fn(x0, 0): [B]).
+
+    value_fn(x: [B, H, C], k: [B] int32) -> [B] estimates the return of the clean trajectory
+    behind the noisy x at level k. Before each denoising step at level k, `num_guide_steps`
+    (static) times: x <- inpaint(x + guide_scale * s_k * grad_x sum(value_fn(x, k))), with
+    s_k = the posterior variance at k when scale_grad_by_variance (static), else 1, and no move
+    at levels k < stop_grad_below (static). guide_scale (traced, scalar or [B]) = 0 gives
+    exactly `ddpm_sample` with the same key. No classifier-free guidance here.
+    """
+    if not isinstance(num_guide_steps, (int, np.integer)) or num_guide_steps < 0:
+        raise ValueError(f"num_guide_steps must be a static int >= 0, got {num_guide_steps}")
+    g = _make_guide(shape, cond, inpaint, 1.0, False, temperature, clip_denoised,
+                    predict_epsilon)
+    init_key, loop_key = jax.random.split(key)
+    x = jax.random.normal(init_key, tuple(shape), jnp.float32)
+    x = apply_inpaint(x * _scale(g.temperature, x, "temperature"), g.inpaint)
+    levels = np.arange(schedule.num_steps - 1, -1, -1, dtype=np.int32)
+    guided = _bind_denoiser(denoise_fn, g, x.shape[0], levels)
+    batch = x.shape[0]
+    value_grad = jax.grad(lambda x, k_vec: jnp.sum(value_fn(x, k_vec)))
+
+    def step(x, k):
+        k_vec = jnp.full((batch,), k, dtype=jnp.int32)
+        factor = jnp.exp(schedule.posterior_log_variance_clipped[k]) if scale_grad_by_variance else 1.0
+        factor = jnp.where(k < stop_grad_below, 0.0, factor)
+        for _ in range(int(num_guide_steps)):
+            move = _scale(guide_scale, x, "guide_scale") * factor * value_grad(x, k_vec)
+            x = apply_inpaint(x + move, g.inpaint)
+        return _ddpm_step(guided, schedule, x, k, loop_key, g), None
+
+    x, _ = jax.lax.scan(step, x, jnp.asarray(levels))
+    return x, value_fn(x, jnp.zeros((batch,), jnp.int32))

@@ -22,9 +22,16 @@ from dstacks_jax.nets.conv import resolve_conv_impl
 
 
 class SequenceDiffusion(NamedTuple):
+    """init(key) -> params; loss and sample as documented in make_sequence_diffusion;
+    denoiser(params) -> the sampling denoiser over the padded length (tabulated when the config
+    says step_tables); schedule; padded: the padded length."""
+
     init: callable
     loss: callable
     sample: callable
+    denoiser: callable = None
+    schedule: object = None
+    padded: int = 0
 
 
 def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
@@ -44,6 +51,8 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
 
     def denoiser(params):
         def denoise_fn(x, k, cond, use_cond):
+            if goal_dim == 0:  # an unconditional network takes no condition flags either
+                return net.apply(params, x, k).astype(x.dtype)
             return net.apply(params, x, k, cond, use_cond).astype(x.dtype)
         return denoise_fn
 
@@ -56,6 +65,8 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
 
     def init(key: jax.Array):
         x = jnp.zeros((1, padded, channels), jnp.float32)
+        if goal_dim == 0:
+            return net.init(key, x, jnp.zeros((1,), jnp.int32))
         return net.init(key, x, jnp.zeros((1,), jnp.int32), jnp.zeros((1, goal_dim), jnp.float32),
                         jnp.ones((1,), bool))
 
@@ -86,4 +97,7 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
             x = gd.ddpm_sample(denoise_fn, schedule, key, shape=values.shape, **common)
         return x[:, :length]
 
-    return SequenceDiffusion(init=init, loss=loss, sample=sample)
+    sampling_denoiser = lambda params: (staged_denoiser(params) if dcfg.step_tables
+                                        else denoiser(params))
+    return SequenceDiffusion(init=init, loss=loss, sample=sample, denoiser=sampling_denoiser,
+                             schedule=schedule, padded=padded)
