@@ -33,9 +33,9 @@ def load_builtin_methods() -> None:
     for optional in ("decision_diffuser", "diffuser"):
         try:
             if optional == "decision_diffuser":
-                from dstacks_jax.baselines import decision_diffuser  # noqa: F401
+                import dstacks_jax.baselines.decision_diffuser  # noqa: F401
             else:
-                from dstacks_jax.baselines import diffuser  # noqa: F401
+                import dstacks_jax.baselines.diffuser  # noqa: F401
         except ModuleNotFoundError as e:
             if e.name != f"dstacks_jax.baselines.{optional}":
                 raise
