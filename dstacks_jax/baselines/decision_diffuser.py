@@ -1,0 +1,254 @@
+"""Decision Diffuser (Ajay et al. 2023): observation-only trajectory diffusion plus inverse dynamics.
+
+A temporal U-Net diffuses a plan of observations o_0..o_{H-1} (epsilon prediction, cosine
+schedule, x0 clipped to [-1, 1], the current observation inpainted at position 0, in training
+and sampling). An MLP a_t = f(o_t, o_{t+1}) trained on the same windows turns the plan into an
+action. Closed loop: every env step draws a fresh plan from the real observation and acts with
+f(o_t, planned o_1).
+
+Goals, by `MethodData.goal_kind`:
+  "return"   (locomotion) the U-Net is conditioned on the scaled return-to-go of the window
+             start, with classifier-free guidance: condition dropout in training, and at test
+             eps = eps_u + w (eps_c - eps_u) for a constant target return; the noise is scaled
+             by a low temperature.
+  "position" (Maze2D) no condition: the target (x, y), at rest when `goal_zero_rest`, is
+             inpainted at the plan's last position, as Diffuser does for Maze2D.
+
+Everything reuses the stack's parts: `modules.sequence_diffusion` (U-Net, schedule, loss,
+samplers), the stack's inverse-dynamics MLP (`modules.action.make_action_mlp` without a goal),
+its optimiser / EMA update and its windowed data; `diffusion_common` holds what DD shares with
+Diffuser. Every hyper-parameter is a field of `DecisionDiffuserConfig`, its default the paper's
+(or its release's) value with the source beside it; `RECIPES` names the variants.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dstacks_jax.baselines.diffusion_common import (ModulesState, check_positive, env_action,
+                                                    goal_observation, goal_rest_dims,
+                                                    make_modules_training, plan_fixed_mask,
+                                                    windowed_data)
+from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod,
+                                          check_goal_kind, register)
+from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
+                                 OptimizerConfig, StackConfig, UnetConfig)
+from dstacks_jax.envs.evaluate import Policy
+from dstacks_jax.modules.action import make_action_mlp
+from dstacks_jax.modules.base import Context, Module, Window
+from dstacks_jax.modules.sequence_diffusion import SequenceDiffusion, make_sequence_diffusion
+from dstacks_jax.nets.mlp import ACTIVATIONS
+
+# The DD paper's Adam at 2e-4 and EMA (decay 0.995, every 10 steps, from step 2,000: the release's
+# trainer, inherited from Diffuser's).
+_DD_OPTIMIZER = OptimizerConfig(learning_rate=2e-4, ema_decay=0.995, ema_every=10,
+                                ema_start=2000)
+
+
+@dataclasses.dataclass(frozen=True)
+class DecisionDiffuserConfig:
+    """Decision Diffuser hyper-parameters; defaults = the DD paper's locomotion setting (App. C)
+    and its release (config/locomotion.py) where the paper is silent.
+
+    horizon: plan length H (DD: 100 for locomotion).
+    unet: DD's temporal U-Net, dim 128, dim_mults (1, 4, 8), kernel 5 (release).
+    diffusion: K = 200 levels, cosine schedule, epsilon prediction, x0 clipped (paper / release);
+      condition dropout 0.25 and guidance weight w = 1.2 (release `condition_dropout`,
+      `condition_guidance_w`; paper App. C); temperature 0.5: every step's noise and the initial
+      noise are scaled by 0.5 (release sampler, "low-temperature sampling"). `sampler` ddpm /
+      ddim, `ddim_steps` and `step_tables` as for the stack.
+    inverse_dynamics: f(o_t, o_{t+1}) -> a_t, 2 hidden layers of 256, ReLU (release
+      `hidden_dim` 256; the paper's appendix says 512).
+    diffusion_optimizer / inverse_optimizer: Adam lr 2e-4, EMA 0.995 every 10 steps from 2,000
+      (paper / release trainer); the release optimises both losses in one Adam step on their
+      mean, Adam being invariant to that factor of 1/2.
+    batch_size: 64 = the release's batch 32 x gradient_accumulate_every 2 (the same gradient).
+    steps_per_call: optimiser steps per train_steps call (runner bookkeeping, not a paper value).
+    target_return: the constant return a "return" plan is conditioned on, in the data's scaled
+      units (discounted return-to-go / returns_scale): 0.9 (release `test_ret`).
+    goal_zero_rest: "position" goals: the non-goal observation dims (Maze2D velocities) are
+      inpainted to 0 at the last position, as Diffuser's Maze2D target [x, y, 0, 0].
+    compute_dtype: "float32" | "bfloat16" for the U-Net's convolutions and dense layers.
+    The paper trains for 1e6 steps (release `n_train_steps`); the runner's step count sets it.
+    """
+
+    horizon: int = 100
+    unet: UnetConfig = UnetConfig(dim=128, dim_mults=(1, 4, 8), kernel_size=5)
+    diffusion: DiffusionConfig = DiffusionConfig(
+        num_steps=200, schedule="cosine", predict_epsilon=True, clip_denoised=True,
+        cond_dropout=0.25, use_guidance=True, guidance_weight=1.2, temperature=0.5)
+    inverse_dynamics: MLPConfig = MLPConfig(hidden_sizes=(256, 256), activation="relu")
+    diffusion_optimizer: OptimizerConfig = _DD_OPTIMIZER
+    inverse_optimizer: OptimizerConfig = _DD_OPTIMIZER
+    batch_size: int = 64
+    steps_per_call: int = 100
+    target_return: float = 0.9
+    goal_zero_rest: bool = True
+    compute_dtype: str = "float32"
+
+
+RECIPES: dict[str, DecisionDiffuserConfig] = {
+    # DD's paper / release setting for D4RL locomotion.
+    "paper": DecisionDiffuserConfig(),
+    # Maze2D (DD's paper has none; the Decision Stacks paper compares DD there): the DS paper's
+    # Maze2D plan lengths (umaze 180, medium 256, large 300; its appendix), the rest as above.
+    "maze2d-umaze": DecisionDiffuserConfig(horizon=180),
+    "maze2d-medium": DecisionDiffuserConfig(horizon=256),
+    "maze2d-large": DecisionDiffuserConfig(horizon=300),
+    # A budget for a few CPU minutes: short plans, 20 levels, a small U-Net, EMA from step 100.
+    "cpu": DecisionDiffuserConfig(
+        horizon=16, unet=UnetConfig(dim=32, dim_mults=(1, 2, 4), kernel_size=5),
+        diffusion=dataclasses.replace(DecisionDiffuserConfig().diffusion, num_steps=20),
+        inverse_dynamics=MLPConfig(hidden_sizes=(128, 128)),
+        diffusion_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
+        inverse_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
+        batch_size=32, steps_per_call=10),
+}
+
+
+def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
+    """Raises ConfigError naming the offending field."""
+    check_positive(cfg, "horizon", "batch_size", "steps_per_call")
+    if cfg.horizon < 2:
+        raise ConfigError(f"DecisionDiffuserConfig.horizon must be >= 2 (the action needs the "
+                          f"planned next observation), got {cfg.horizon}")
+    d = cfg.diffusion
+    if d.sampler not in ("ddpm", "ddim"):
+        raise ConfigError(f"DecisionDiffuserConfig.diffusion.sampler={d.sampler!r} is not one of "
+                          f"['ddpm', 'ddim']")
+    if not 0.0 <= d.cond_dropout < 1.0:
+        raise ConfigError(f"DecisionDiffuserConfig.diffusion.cond_dropout must be in [0, 1), "
+                          f"got {d.cond_dropout}")
+    if d.warm_start_steps:
+        raise ConfigError("DecisionDiffuserConfig.diffusion.warm_start_steps must be 0: DD draws "
+                          "every plan from noise")
+    if cfg.inverse_dynamics.activation not in ACTIVATIONS:
+        raise ConfigError(f"DecisionDiffuserConfig.inverse_dynamics.activation="
+                          f"{cfg.inverse_dynamics.activation!r} is not one of {sorted(ACTIVATIONS)}")
+    if cfg.compute_dtype not in ("float32", "bfloat16"):
+        raise ConfigError(f"DecisionDiffuserConfig.compute_dtype={cfg.compute_dtype!r} is not one "
+                          f"of ['float32', 'bfloat16']")
+    return cfg
+
+
+def inverse_dynamics_module(cfg: DecisionDiffuserConfig, obs_dim: int, act_dim: int) -> Module:
+    """The stack's MLP action module with no goal input: a_j = f(o_j, o_{j+1}) over the window's
+    H - 1 consecutive pairs (weights: both steps real)."""
+    stack = StackConfig(obs_dim=obs_dim, act_dim=act_dim, goal_dim=0,
+                        action=ModuleConfig(kind="mlp", mlp=cfg.inverse_dynamics,
+                                            compute_dtype=cfg.compute_dtype),
+                        obs_horizon=cfg.horizon, context_history=0,
+                        context_future=cfg.horizon - 1, replan_every=1)
+    module = make_action_mlp(stack)
+
+    def loss(params, window: Window, key):
+        return module.loss(params, window.replace(goal=window.goal[:, :0]), key)
+
+    return module._replace(loss=loss)
+
+
+class DecisionDiffuserParts(NamedTuple):
+    """The pieces of a built Decision Diffuser (make_method returns init, train_steps, policy).
+
+    modules: {"diffusion", "inverse_dynamics"}: the two `Module`s trained side by side.
+    model: the observation diffusion (`modules.sequence_diffusion.SequenceDiffusion`).
+    plan(state, observation [obs_dim] env units, goal [goal_size] env units, key,
+      target_return=None) -> the plan [H, obs_dim] in model units (EMA parameters);
+      target_return (traced; None = the config's) conditions a "return" plan.
+    action(state, plan [H, obs_dim]) -> [act_dim] env units: f(plan[0], plan[1]) (EMA).
+    """
+
+    init: Callable
+    train_steps: Callable
+    policy: Callable
+    modules: dict
+    model: SequenceDiffusion
+    plan: Callable
+    action: Callable
+
+
+def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
+                            ) -> DecisionDiffuserParts:
+    """DD on `data` (see the module docstring)."""
+    validate_dd_config(cfg)
+    goal_kind = check_goal_kind(data.goal_kind)
+    obs_dim, act_dim, horizon = data.train.obs_dim, data.train.act_dim, cfg.horizon
+    normalizers = data.normalizers
+    returns = goal_kind == "return"
+    if returns:
+        goal_dims, rest_dims, dcfg = None, (), cfg.diffusion
+    else:
+        if not normalizers.goal_obs_dims:
+            raise ConfigError("decision_diffuser: goal_kind 'position' needs "
+                              "normalizers.goal_obs_dims (the observation dims of the target)")
+        rest_dims = goal_rest_dims(obs_dim, normalizers.goal_obs_dims, cfg.goal_zero_rest)
+        goal_dims = tuple(normalizers.goal_obs_dims) + rest_dims
+        # No condition to guide with: the goal is inpainted.
+        dcfg = dataclasses.replace(cfg.diffusion, use_guidance=False, cond_dropout=0.0)
+    module_cfg = ModuleConfig(kind="diffusion", unet=cfg.unet, diffusion=dcfg,
+                              compute_dtype=cfg.compute_dtype)
+    model = make_sequence_diffusion(module_cfg, obs_dim, horizon, 1 if returns else 0)
+    fixed = jnp.asarray(plan_fixed_mask(horizon, obs_dim, goal_dims))
+
+    def diffusion_loss(params, window: Window, key):
+        mask = jnp.broadcast_to(fixed[None], window.observations.shape)
+        weights = jnp.broadcast_to(window.valid[:, :, None], mask.shape)
+        return model.loss(params, window.observations, window.goal if returns else None, mask,
+                          weights, key)
+
+    modules = {"diffusion": Module("observation", "diffusion", model.init, diffusion_loss,
+                                   None, horizon),
+               "inverse_dynamics": inverse_dynamics_module(cfg, obs_dim, act_dim)}
+    optimizers = {"diffusion": cfg.diffusion_optimizer,
+                  "inverse_dynamics": cfg.inverse_optimizer}
+    init, train_steps = make_modules_training(modules, optimizers, windowed_data(data, horizon),
+                                              cfg.batch_size, cfg.steps_per_call)
+
+    def plan(state: ModulesState, observation: jax.Array, goal: jax.Array, key: jax.Array,
+             target_return: float | jax.Array | None = None) -> jax.Array:
+        values = jnp.zeros((horizon, obs_dim), jnp.float32)
+        values = values.at[0].set(normalizers.observations.normalize(
+            jnp.asarray(observation, jnp.float32)))
+        target = cfg.target_return if target_return is None else target_return
+        cond = jnp.full((1, 1), target, jnp.float32) if returns else None
+        if not returns:
+            values = values.at[horizon - 1].set(goal_observation(normalizers, goal, rest_dims))
+        params = state.modules["diffusion"].ema_params
+        return model.sample(params, values[None], fixed[None], cond, key)[0]
+
+    inverse = modules["inverse_dynamics"]
+
+    def action(state: ModulesState, x: jax.Array) -> jax.Array:
+        # Row 0 of the plan is the real observation (inpainted), row 1 the planned next one.
+        context = Context(observations=x[None, :2], rewards=jnp.zeros((1, 2)),
+                          actions=jnp.zeros((1, 2, act_dim)), goal=jnp.zeros((1, 0)),
+                          position=jnp.zeros((), jnp.int32))
+        a = inverse.sample(state.modules["inverse_dynamics"].ema_params, context, None)[0, 0]
+        return env_action(normalizers, a)
+
+    def policy(state: ModulesState) -> Policy:
+        def init_fn(observation, goal, key):
+            del observation, goal, key
+            return jnp.zeros((), jnp.int32)
+
+        def act(step, observation, goal, key, previous_reward):
+            del previous_reward
+            return action(state, plan(state, observation, goal, key)), step + 1
+
+        return Policy(init=init_fn, act=act)
+
+    return DecisionDiffuserParts(init, train_steps, policy, modules, model, plan, action)
+
+
+def make_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData) -> OfflineMethod:
+    """The registry's make_method: init / train_steps / policy of `build_decision_diffuser`."""
+    parts = build_decision_diffuser(cfg, data)
+    return OfflineMethod(init=parts.init, train_steps=parts.train_steps, policy=parts.policy)
+
+
+register(MethodSpec(name="decision_diffuser", config_type=DecisionDiffuserConfig,
+                    make_method=make_decision_diffuser))
