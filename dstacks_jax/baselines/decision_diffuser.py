@@ -29,12 +29,12 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dstacks_jax.baselines.diffusion_common import (ModulesState, check_positive, env_action,
-                                                    goal_observation, goal_rest_dims,
+from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
+                                                    env_action, goal_observation,
+                                                    inpainted_goal_dims,
                                                     make_modules_training, plan_fixed_mask,
                                                     windowed_data)
-from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod,
-                                          check_goal_kind, register)
+from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
                                  OptimizerConfig, StackConfig, UnetConfig)
 from dstacks_jax.envs.evaluate import Policy
@@ -70,6 +70,8 @@ class DecisionDiffuserConfig:
     steps_per_call: optimiser steps per train_steps call (runner bookkeeping, not a paper value).
     target_return: the constant return a "return" plan is conditioned on, in the data's scaled
       units (discounted return-to-go / returns_scale): 0.9 (release `test_ret`).
+    termination_penalty: added to the reward of a terminal step before the returns-to-go the
+      model is conditioned on are computed (release `termination_penalty` -100).
     goal_zero_rest: "position" goals: the non-goal observation dims (Maze2D velocities) are
       inpainted to 0 at the last position, as Diffuser's Maze2D target [x, y, 0, 0].
     compute_dtype: "float32" | "bfloat16" for the U-Net's convolutions and dense layers.
@@ -87,6 +89,7 @@ class DecisionDiffuserConfig:
     batch_size: int = 64
     steps_per_call: int = 100
     target_return: float = 0.9
+    termination_penalty: float = -100.0
     goal_zero_rest: bool = True
     compute_dtype: str = "float32"
 
@@ -117,21 +120,15 @@ def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
         raise ConfigError(f"DecisionDiffuserConfig.horizon must be >= 2 (the action needs the "
                           f"planned next observation), got {cfg.horizon}")
     d = cfg.diffusion
-    if d.sampler not in ("ddpm", "ddim"):
-        raise ConfigError(f"DecisionDiffuserConfig.diffusion.sampler={d.sampler!r} is not one of "
-                          f"['ddpm', 'ddim']")
+    check_choice(cfg, "diffusion.sampler", d.sampler, ("ddpm", "ddim"))
+    check_choice(cfg, "inverse_dynamics.activation", cfg.inverse_dynamics.activation, ACTIVATIONS)
+    check_choice(cfg, "compute_dtype", cfg.compute_dtype, ("float32", "bfloat16"))
     if not 0.0 <= d.cond_dropout < 1.0:
         raise ConfigError(f"DecisionDiffuserConfig.diffusion.cond_dropout must be in [0, 1), "
                           f"got {d.cond_dropout}")
     if d.warm_start_steps:
         raise ConfigError("DecisionDiffuserConfig.diffusion.warm_start_steps must be 0: DD draws "
                           "every plan from noise")
-    if cfg.inverse_dynamics.activation not in ACTIVATIONS:
-        raise ConfigError(f"DecisionDiffuserConfig.inverse_dynamics.activation="
-                          f"{cfg.inverse_dynamics.activation!r} is not one of {sorted(ACTIVATIONS)}")
-    if cfg.compute_dtype not in ("float32", "bfloat16"):
-        raise ConfigError(f"DecisionDiffuserConfig.compute_dtype={cfg.compute_dtype!r} is not one "
-                          f"of ['float32', 'bfloat16']")
     return cfg
 
 
@@ -175,20 +172,13 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
                             ) -> DecisionDiffuserParts:
     """DD on `data` (see the module docstring)."""
     validate_dd_config(cfg)
-    goal_kind = check_goal_kind(data.goal_kind)
     obs_dim, act_dim, horizon = data.train.obs_dim, data.train.act_dim, cfg.horizon
     normalizers = data.normalizers
-    returns = goal_kind == "return"
-    if returns:
-        goal_dims, rest_dims, dcfg = None, (), cfg.diffusion
-    else:
-        if not normalizers.goal_obs_dims:
-            raise ConfigError("decision_diffuser: goal_kind 'position' needs "
-                              "normalizers.goal_obs_dims (the observation dims of the target)")
-        rest_dims = goal_rest_dims(obs_dim, normalizers.goal_obs_dims, cfg.goal_zero_rest)
-        goal_dims = tuple(normalizers.goal_obs_dims) + rest_dims
-        # No condition to guide with: the goal is inpainted.
-        dcfg = dataclasses.replace(cfg.diffusion, use_guidance=False, cond_dropout=0.0)
+    goal_dims, rest_dims = inpainted_goal_dims("decision_diffuser", data, cfg.goal_zero_rest)
+    returns = goal_dims is None
+    # A "position" goal is inpainted: no condition to guide with.
+    dcfg = (cfg.diffusion if returns else
+            dataclasses.replace(cfg.diffusion, use_guidance=False, cond_dropout=0.0))
     module_cfg = ModuleConfig(kind="diffusion", unet=cfg.unet, diffusion=dcfg,
                               compute_dtype=cfg.compute_dtype)
     model = make_sequence_diffusion(module_cfg, obs_dim, horizon, 1 if returns else 0)
@@ -205,8 +195,10 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
                "inverse_dynamics": inverse_dynamics_module(cfg, obs_dim, act_dim)}
     optimizers = {"diffusion": cfg.diffusion_optimizer,
                   "inverse_dynamics": cfg.inverse_optimizer}
-    init, train_steps = make_modules_training(modules, optimizers, windowed_data(data, horizon),
-                                              cfg.batch_size, cfg.steps_per_call)
+    init, train_steps = make_modules_training(
+        modules, optimizers,
+        windowed_data(data, horizon, termination_penalty=cfg.termination_penalty),
+        cfg.batch_size, cfg.steps_per_call)
 
     def plan(state: ModulesState, observation: jax.Array, goal: jax.Array, key: jax.Array,
              target_return: float | jax.Array | None = None) -> jax.Array:

@@ -33,12 +33,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dstacks_jax.baselines.diffusion_common import (ModulesState, check_positive, env_action,
-                                                    goal_observation, goal_rest_dims,
+from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
+                                                    env_action, goal_observation,
+                                                    inpainted_goal_dims,
                                                     make_modules_training, plan_fixed_mask,
                                                     windowed_data)
-from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod,
-                                          check_goal_kind, register)
+from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
                                  OptimizerConfig, UnetConfig)
 from dstacks_jax.envs.evaluate import Policy
@@ -70,6 +70,12 @@ class DiffuserConfig:
       U-Net encoder then an MLP; an MLP over the whole window is what this reimplementation
       uses); value_time_dim: width of the level embedding.
     value_optimizer: Adam 2e-4 (release `values` config), EMA as the diffusion's.
+    value_discount: the value target is the return-to-go of the window start discounted by
+      0.997 (the release plans with values trained at `discount` 0.997), divided by the data's
+      returns_scale; termination_penalty: -100 added to a terminal step's reward first
+      (release `termination_penalty`). The release's value model reads trajectories under a
+      min-max normaliser while its diffusion uses a Gaussian one; here both share the data's
+      normalisers, so the value's gradient lives in the space being denoised.
     guide_scale: 0.1 (release `scale` for hopper / walker2d; the paper's range is 1e-4 .. 0.1).
     num_guide_steps: 2 gradient steps per level (release `n_guide_steps`).
     stop_grad_below: no guidance at levels k < 2 (release `t_stopgrad`).
@@ -92,6 +98,8 @@ class DiffuserConfig:
     action_weight: float = 10.0
     value: MLPConfig = MLPConfig(hidden_sizes=(256, 256), activation="mish")
     value_time_dim: int = 32
+    value_discount: float = 0.997
+    termination_penalty: float = -100.0
     diffusion_optimizer: OptimizerConfig = _DIFFUSER_OPTIMIZER
     value_optimizer: OptimizerConfig = _DIFFUSER_OPTIMIZER
     guide_scale: float = 0.1
@@ -119,7 +127,10 @@ def _maze2d(horizon: int, num_steps: int) -> DiffuserConfig:
 RECIPES: dict[str, DiffuserConfig] = {
     # hopper / walker2d locomotion (release config/locomotion.py).
     "paper": DiffuserConfig(),
-    # halfcheetah: horizon 4, dim_mults (1, 4, 8), guide scale 1e-3, no guidance below level 4.
+    # hopper-medium-expert: guide scale 1e-4, no guidance below level 4 (release override).
+    "hopper-medium-expert": DiffuserConfig(guide_scale=1e-4, stop_grad_below=4),
+    # halfcheetah: horizon 4, dim_mults (1, 4, 8), guide scale 1e-3, no guidance below level 4
+    # (release override; its U-Net there also has attention, which this U-Net has not).
     "halfcheetah": DiffuserConfig(horizon=4, unet=UnetConfig(dim=32, dim_mults=(1, 4, 8)),
                                   guide_scale=1e-3, stop_grad_below=4),
     "maze2d-umaze": _maze2d(128, 64),
@@ -146,14 +157,15 @@ def validate_diffuser_config(cfg: DiffuserConfig) -> DiffuserConfig:
         raise ConfigError(f"{name}.horizon must be >= 2, got {cfg.horizon}")
     if cfg.value_time_dim % 2:
         raise ConfigError(f"{name}.value_time_dim must be even, got {cfg.value_time_dim}")
-    if cfg.control not in CONTROLS:
-        raise ConfigError(f"{name}.control={cfg.control!r} is not one of {list(CONTROLS)}")
+    check_choice(cfg, "control", cfg.control, CONTROLS)
     for field in ("num_guide_steps", "stop_grad_below", "replan_every"):
         value = getattr(cfg, field)
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ConfigError(f"{name}.{field} must be an int >= 0, got {value!r}")
     if not cfg.guide_scale >= 0.0:
         raise ConfigError(f"{name}.guide_scale must be >= 0, got {cfg.guide_scale}")
+    if not 0.0 <= cfg.value_discount <= 1.0:
+        raise ConfigError(f"{name}.value_discount must be in [0, 1], got {cfg.value_discount}")
     if not cfg.action_weight > 0.0:
         raise ConfigError(f"{name}.action_weight must be > 0, got {cfg.action_weight}")
     if cfg.diffusion.use_guidance or cfg.diffusion.warm_start_steps:
@@ -162,12 +174,8 @@ def validate_diffuser_config(cfg: DiffuserConfig) -> DiffuserConfig:
     if cfg.diffusion.sampler != "ddpm":
         raise ConfigError(f"{name}.diffusion.sampler must be 'ddpm' (value guidance steps every "
                           f"ancestral level), got {cfg.diffusion.sampler!r}")
-    if cfg.value.activation not in ACTIVATIONS:
-        raise ConfigError(f"{name}.value.activation={cfg.value.activation!r} is not one of "
-                          f"{sorted(ACTIVATIONS)}")
-    if cfg.compute_dtype not in ("float32", "bfloat16"):
-        raise ConfigError(f"{name}.compute_dtype={cfg.compute_dtype!r} is not one of "
-                          f"['float32', 'bfloat16']")
+    check_choice(cfg, "value.activation", cfg.value.activation, ACTIVATIONS)
+    check_choice(cfg, "compute_dtype", cfg.compute_dtype, ("float32", "bfloat16"))
     return cfg
 
 
@@ -240,19 +248,11 @@ def _value_module(cfg: DiffuserConfig, net: ValueNet, model: SequenceDiffusion,
 def build_diffuser(cfg: DiffuserConfig, data: MethodData) -> DiffuserParts:
     """Diffuser on `data` (see the module docstring)."""
     validate_diffuser_config(cfg)
-    goal_kind = check_goal_kind(data.goal_kind)
     obs_dim, act_dim, horizon = data.train.obs_dim, data.train.act_dim, cfg.horizon
     channels = obs_dim + act_dim
     normalizers = data.normalizers
-    guided = goal_kind == "return"
-    if guided:
-        goal_dims, rest_dims = None, ()
-    else:
-        if not normalizers.goal_obs_dims:
-            raise ConfigError("diffuser: goal_kind 'position' needs normalizers.goal_obs_dims "
-                              "(the observation dims of the target)")
-        rest_dims = goal_rest_dims(obs_dim, normalizers.goal_obs_dims, cfg.goal_zero_rest)
-        goal_dims = tuple(normalizers.goal_obs_dims) + rest_dims
+    goal_dims, rest_dims = inpainted_goal_dims("diffuser", data, cfg.goal_zero_rest)
+    guided = goal_dims is None
     if cfg.control == "waypoint":
         _check_waypoint_layout(guided, obs_dim, act_dim, normalizers.goal_obs_dims)
     divisor = 2 ** (len(cfg.unet.dim_mults) - 1)
@@ -282,8 +282,10 @@ def build_diffuser(cfg: DiffuserConfig, data: MethodData) -> DiffuserParts:
                              cfg.value_time_dim)
         modules["value"] = _value_module(cfg, value_net, model, fixed, obs_dim, act_dim)
         optimizers["value"] = cfg.value_optimizer
-    init, train_steps = make_modules_training(modules, optimizers, windowed_data(data, horizon),
-                                              cfg.batch_size, cfg.steps_per_call)
+    dataset = windowed_data(data, horizon, gamma=cfg.value_discount,
+                            termination_penalty=cfg.termination_penalty)
+    init, train_steps = make_modules_training(modules, optimizers, dataset, cfg.batch_size,
+                                              cfg.steps_per_call)
     samples = cfg.num_samples
 
     def plan(state: ModulesState, observation: jax.Array, goal: jax.Array, key: jax.Array):

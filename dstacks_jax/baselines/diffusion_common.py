@@ -10,6 +10,7 @@ plan (Maze2D: the current observation at position 0, the target at the last posi
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, Mapping, Sequence
 
 import flax.struct
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from dstacks_jax.baselines.method import MethodData
+from dstacks_jax.baselines.method import MethodData, check_goal_kind
 from dstacks_jax.configs import ConfigError, OptimizerConfig
 from dstacks_jax.data.normalizers import DataNormalizers
 from dstacks_jax.data.windows import WindowedDataset, make_windowed_dataset, sample_batch
@@ -34,12 +35,22 @@ class ModulesState:
     modules: dict
 
 
-def windowed_data(data: MethodData, horizon: int) -> WindowedDataset:
+def windowed_data(data: MethodData, horizon: int, *, gamma: float | None = None,
+                  termination_penalty: float = 0.0) -> WindowedDataset:
     """`data.train` as windows of `horizon` steps in model units (the data's normalisers;
-    returns-to-go discounted by data.gamma and divided by data.returns_scale)."""
+    returns-to-go discounted by `gamma` (default data.gamma) and divided by data.returns_scale).
+
+    termination_penalty: added to the raw reward of every step that ends its episode in a
+    terminal state (Diffuser / DD: -100, so falls are worth less than time-outs) before the
+    returns-to-go are computed.
+    """
     n = data.normalizers
+    episodes = data.train
+    if termination_penalty:
+        rewards = episodes.rewards + np.float32(termination_penalty) * episodes.terminals
+        episodes = dataclasses.replace(episodes, rewards=rewards.astype(np.float32))
     return make_windowed_dataset(
-        data.train, horizon, normalizers=n, gamma=data.gamma,
+        episodes, horizon, normalizers=n, gamma=data.gamma if gamma is None else gamma,
         returns_scale=data.returns_scale if n.returns_scale is None else None,
         reward_scale=data.reward_scale if n.reward_scale is None else None)
 
@@ -58,6 +69,13 @@ def check_positive(config: object, *names: str) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConfigError(f"{type(config).__name__}.{name} must be an int >= 1, got {value!r}")
+
+
+def check_choice(config: object, field: str, value: object, choices) -> None:
+    """ConfigError naming `field` of `config` when value is not one of choices."""
+    if value not in choices:
+        raise ConfigError(f"{type(config).__name__}.{field}={value!r} is not one of "
+                          f"{sorted(choices)}")
 
 
 def make_modules_training(modules: Mapping[str, Module],
@@ -118,10 +136,23 @@ def make_modules_training(modules: Mapping[str, Module],
     return jax.jit(init), looped
 
 
-def goal_rest_dims(obs_dim: int, goal_obs_dims: Sequence[int], zero_rest: bool) -> tuple[int, ...]:
-    """The observation dims pinned to 0 (env units) where a goal is inpainted: every non-goal dim
-    when zero_rest (Maze2D: the velocities, so the plan arrives at rest), else none."""
-    return tuple(d for d in range(obs_dim) if zero_rest and d not in set(goal_obs_dims))
+def inpainted_goal_dims(method: str, data: MethodData, zero_rest: bool
+                        ) -> tuple[tuple[int, ...] | None, tuple[int, ...]]:
+    """(dims fixed at the plan's last position, the part of them pinned to 0 env units).
+
+    "return" goals: (None, ()), nothing at the end is fixed. "position" goals: the goal dims
+    (normalizers.goal_obs_dims) plus, when zero_rest, every other observation dim (Maze2D: the
+    velocities, so the plan arrives at rest, as Diffuser's target [x, y, 0, 0]).
+    """
+    check_goal_kind(data.goal_kind)
+    if data.goal_kind == "return":
+        return None, ()
+    dims = data.normalizers.goal_obs_dims
+    if not dims:
+        raise ConfigError(f"{method}: goal_kind 'position' needs normalizers.goal_obs_dims (the "
+                          f"observation dims of the target)")
+    rest = tuple(d for d in range(data.train.obs_dim) if zero_rest and d not in set(dims))
+    return tuple(dims) + rest, rest
 
 
 def plan_fixed_mask(horizon: int, obs_dim: int, goal_dims: Sequence[int] | None) -> np.ndarray:
