@@ -30,6 +30,8 @@ def load_builtin_methods() -> None:
     Decision Diffuser and Diffuser are optional: where their modules are absent, `get_method`
     reports them as not registered.
     """
+    from dstacks_jax.baselines import bc_method, cql, dt, iql  # noqa: F401 (they register)
+
     for optional in ("decision_diffuser", "diffuser"):
         try:
             if optional == "decision_diffuser":
