@@ -96,6 +96,17 @@ CPU: dict[str, dict[str, Any]] = {
 CPU_TRAIN_STEPS = {"bc": 2_000, "dt": 500, "iql": 2_000, "cql": 1_000}
 
 
+def register_recipe(method: str, paper: dict[str, Any], *, maze2d: dict[str, Any] | None = None,
+                    cpu: dict[str, Any] | None = None, train_steps: int,
+                    cpu_train_steps: int) -> None:
+    """Adds the recipe of a method defined in another module (its numbers and their sources
+    stay in that module); `paper` must hold `steps_per_call`."""
+    if "steps_per_call" not in paper:
+        raise ValueError(f"recipe of {method!r}: paper values need steps_per_call")
+    PAPER[method], MAZE2D[method], CPU[method] = dict(paper), dict(maze2d or {}), dict(cpu or {})
+    TRAIN_STEPS[method], CPU_TRAIN_STEPS[method] = int(train_steps), int(cpu_train_steps)
+
+
 def method_config(method: str, env_name: str, budget: str = "1.0") -> dict[str, Any]:
     """The method_config section of `method` for `env_name` ('hopper', 'maze2d-umaze', ...) at
     `budget` ('cpu', or a step fraction such as '0.01': networks stay the paper's)."""

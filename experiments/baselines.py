@@ -1,0 +1,86 @@
+"""The paper's baselines on the stack's datasets: BC, Decision Transformer, IQL, CQL (and
+Decision Diffuser / Diffuser where their modules are installed), one method per run.
+
+    dstacks run --config experiments/baselines.py:iql,hopper-medium
+    dstacks run --config experiments/baselines.py:dt,walker2d-medium-replay,pomdp=true
+    dstacks run --config experiments/baselines.py:cql,maze2d-umaze,budget=0.1
+    dstacks run --config experiments/baselines.py:bc,maze2d-umaze,budget=cpu
+
+Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>|cpu]'.
+  method: bc | dt | iql | cql | dd | diffuser (a method whose module is absent is reported as
+    not registered).
+  dataset: hopper / walker2d / halfcheetah x medium / medium-replay / medium-expert, or
+    maze2d-umaze / maze2d-medium / maze2d-large.
+  pomdp: as experiments/locomotion.py (true: the last two velocity dims hidden; the training
+    data is occluded the same way).
+  budget: a fraction of the method paper's optimiser steps (networks unchanged; for Maze2D the
+    generated dataset shrinks too, as the stack's budget runs), or 'cpu': the small networks and
+    short runs of recipes.CPU (a pipeline check; a 100k-step Maze2D dataset).
+
+Hyper-parameters: dstacks_jax/baselines/recipes.py (each method's paper, with the choices made
+for our datasets). Data, env, evaluation seeds and episode count are the stack's
+(dstacks_jax/paper_configs.py), so a baseline and the stack are scored alike; observations are
+normalised by mean / std for DT, IQL and CQL (DT's recipe), by the stack's CDF normaliser for
+BC (its actions are regressed in the normalised [-1, 1] box).
+"""
+
+import ml_collections
+
+from dstacks_jax import paper_configs as common
+from dstacks_jax.baselines import get_method, recipes
+from dstacks_jax.configs import to_dict
+
+MAZE2D_CPU_STEPS = 100_000  # the Maze2D dataset size of budget=cpu
+LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in common.LOCOMOTION_ENVS
+                            for d in common.LOCOMOTION_DATASETS)
+MAZE2D_DATASETS = tuple(f"maze2d-{m}" for m in common.MAZES)
+
+
+def get_config(arg: str = "bc,maze2d-umaze") -> ml_collections.ConfigDict:
+    args = common.parse_arg(arg, ("method", "dataset"), {"pomdp": "false", "budget": "1.0"})
+    method, dataset, budget = args["method"], args["dataset"], args["budget"].lower()
+    spec = get_method(method)  # ConfigError "method 'dd' is not registered" when absent
+    steps = recipes.train_steps(method, budget)
+    if dataset in MAZE2D_DATASETS:
+        data, env_name, pomdp = _maze_data(dataset, budget), dataset, ""
+    elif dataset in LOCOMOTION_DATASETS:
+        env_name, _ = common.split_dataset_name(dataset)
+        data = common._data(dataset, returns_scale=common.RETURNS_SCALE[env_name],
+                            reward_scale=common.LOCOMOTION_REWARD_SCALE)
+        pomdp = common.pomdp_preset({"true": True, "1": True, "false": False, "0": False,
+                                     "": False}.get(args["pomdp"].lower(), args["pomdp"]))
+    else:
+        raise ValueError(f"dataset: expected one of {list(LOCOMOTION_DATASETS + MAZE2D_DATASETS)}"
+                         f", got {dataset!r}")
+    data.normalizer = "cdf" if method == "bc" else "gaussian"
+    values = recipes.method_config(method, env_name, budget)
+    if "decay_steps" in {f for f in spec.config_type.__dataclass_fields__}:
+        values["decay_steps"] = steps  # IQL's actor learning-rate cosine runs over the whole run
+    per_call = values["steps_per_call"]
+
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+    config.method = method
+    config.method_config = ml_collections.ConfigDict(to_dict(spec.config_type(**values)))
+    config.data = data
+    config.train = ml_collections.ConfigDict(dict(
+        steps=steps, log_every=_multiple(min(common.LOG_EVERY, steps / 20), per_call),
+        checkpoint_every=_multiple(min(common.CHECKPOINT_EVERY, steps), per_call)))
+    config.env = common._env(env_name, pomdp=pomdp)
+    config.eval = common.paper_eval(0.0)
+    return config
+
+
+def _maze_data(dataset: str, budget: str) -> ml_collections.ConfigDict:
+    maze = dataset.split("-", 1)[1]
+    if budget == "cpu":
+        num_steps = MAZE2D_CPU_STEPS
+    else:
+        fraction = common.check_budget(float(budget))
+        num_steps = 0 if fraction == 1.0 else max(
+            common.MIN_MAZE2D_STEPS, int(round(common.MAZE2D_DATASET_STEPS[maze] * fraction)))
+    return common._data(dataset, returns_scale=1.0, reward_scale=1.0, num_steps=num_steps)
+
+
+def _multiple(value: float, unit: int) -> int:
+    return max(unit, int(round(value / unit)) * unit)
