@@ -52,7 +52,7 @@ def gaussian_log_prob(x: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.
 class TanhMeanGaussianActor(nn.Module):
     """IQL's actor: N(tanh(mu(x)), exp(log_std)) with a state-independent log std.
 
-    x: [..., in] -> (mean [..., act], log_std [act])."""
+    x: [..., in] -> (mean [..., act], log_std [..., act] (one value per action dim))."""
 
     hidden_sizes: Sequence[int]
     act_dim: int
@@ -63,7 +63,8 @@ class TanhMeanGaussianActor(nn.Module):
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean = jnp.tanh(MLP(hidden_sizes=tuple(self.hidden_sizes), out_dim=self.act_dim)(x))
         log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
-        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        log_std = jnp.clip(log_std, self.log_std_min, self.log_std_max)
+        return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
 class TanhGaussianActor(nn.Module):

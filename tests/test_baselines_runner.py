@@ -1,0 +1,90 @@
+"""Every baseline method trains and evaluates through the runner on tiny data; resume is exact;
+a changed configuration in a work directory fails clearly."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from dstacks_jax.baselines.runner import (CHECKPOINT_DIR, prepare_baseline,
+                                          restore_method_checkpoint, run_baseline)
+from dstacks_jax.configs import ConfigError
+from dstacks_jax.data.hdf5 import write_d4rl_hdf5
+from dstacks_jax.experiment import load_experiment_config
+from dstacks_jax.testing import synthetic_episodes
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BASELINES = os.path.join(ROOT, "experiments", "baselines.py")
+
+# Tiny networks of each method (the cpu budget is still too large for a test).
+TINY = {
+    "bc": dict(hidden_sizes=(8,), batch_size=8),
+    "dt": dict(hidden=8, num_layers=1, context_length=3, batch_size=4, warmup_steps=2),
+    "iql": dict(hidden_sizes=(8,), batch_size=8),
+    "cql": dict(hidden_sizes=(8,), batch_size=8, num_sampled_actions=2),
+}
+
+
+def _dataset(tmp_path, obs_dim: int, act_dim: int, goal_dim: int = 0) -> str:
+    path = tmp_path / f"data_{obs_dim}.hdf5"
+    if not path.exists():
+        write_d4rl_hdf5(path, synthetic_episodes(num_episodes=5, length=12, obs_dim=obs_dim,
+                                                 act_dim=act_dim, goal_dim=goal_dim))
+    return str(path)
+
+
+def _config(method: str, dataset: str, path: str, steps: int = 4, **overrides):
+    config = load_experiment_config(f"{BASELINES}:{method},{dataset},budget=cpu")
+    config.data.path = path
+    config.train.steps, config.train.log_every, config.train.checkpoint_every = steps, 2, 2
+    config.method_config.steps_per_call = 2
+    for name, value in {**TINY[method], **overrides}.items():
+        setattr(config.method_config, name, value)
+    config.eval.num_episodes, config.eval.max_steps, config.eval.backend = 2, 4, "cpu"
+    return config
+
+
+@pytest.mark.parametrize("method", ["bc", "dt", "iql", "cql"])
+def test_method_trains_and_evaluates_on_maze2d(tmp_path, method):
+    workdir = tmp_path / "work"
+    out = run_baseline(_config(method, "maze2d-umaze", _dataset(tmp_path, 4, 2, 2)), str(workdir))
+    assert out["step"] == 4
+    report = json.loads((workdir / "eval.json").read_text())
+    assert report["method"] == method and report["lengths"] == [4, 4]
+    assert np.all(np.isfinite(report["scores"]))
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [2, 4]
+    assert any(k.startswith("train/") and k.endswith("/loss") for k in records[0])
+    for name in ("config.json", "learning_curves.png", "scores.png", "rollouts.png"):
+        assert (workdir / name).exists(), name
+
+
+def test_pomdp_locomotion_run_occludes_the_data(tmp_path):
+    config = _config("dt", "hopper-medium", _dataset(tmp_path, 11, 3))
+    config.env.pomdp = "last2_velocity"
+    run = prepare_baseline(config, str(tmp_path / "work"))
+    assert run.data.train.obs_dim == 9 and run.data.goal_kind == "return"
+    out = run_baseline(config, str(tmp_path / "work"))
+    assert out["eval"]["lengths"] == [4, 4] and out["eval"]["env"] == "hopper"
+
+
+def test_resume_continues_exactly_and_a_changed_config_fails(tmp_path):
+    path = _dataset(tmp_path, 4, 2, 2)
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    run_baseline(_config("iql", "maze2d-umaze", path, steps=6), str(whole), evaluate=False)
+    run_baseline(_config("iql", "maze2d-umaze", path, steps=2), str(split), evaluate=False)
+    run_baseline(_config("iql", "maze2d-umaze", path, steps=6), str(split), evaluate=False)
+    run = prepare_baseline(_config("iql", "maze2d-umaze", path, steps=6), str(whole))
+    key = jax.random.split(jax.random.PRNGKey(0))[0]
+    states = [restore_method_checkpoint(str(d / CHECKPOINT_DIR), run.method, key, run.resolved)
+              for d in (whole, split)]
+    assert states[0][0] == states[1][0] == 6
+    for a, b in zip(jax.tree_util.tree_leaves(states[0][1]), jax.tree_util.tree_leaves(states[1][1])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    steps = [json.loads(line)["step"] for line in (split / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6]
+    with pytest.raises(ConfigError, match="different configuration.*method_config"):
+        run_baseline(_config("iql", "maze2d-umaze", path, steps=8, expectile=0.8), str(split),
+                     evaluate=False)
