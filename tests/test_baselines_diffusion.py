@@ -10,6 +10,7 @@ import pytest
 
 from dstacks_jax import envs
 from dstacks_jax.baselines import decision_diffuser as dd
+from dstacks_jax.baselines import recipes
 from dstacks_jax.baselines import diffuser as df
 from dstacks_jax.baselines.diffusion_common import make_modules_training, windowed_data
 from dstacks_jax.baselines.method import MethodData, get_method
@@ -27,13 +28,13 @@ TINY_DD = dd.DecisionDiffuserConfig(
     horizon=8, unet=TINY_UNET,
     diffusion=dataclasses.replace(dd.DecisionDiffuserConfig().diffusion, num_steps=4),
     inverse_dynamics=MLPConfig(hidden_sizes=(16, 16)), diffusion_optimizer=TINY_OPT,
-    inverse_optimizer=TINY_OPT, batch_size=4, steps_per_call=2)
+    inverse_optimizer=TINY_OPT, batch_size=4, steps_per_call=2, normalizer="")
 TINY_DIFFUSER = df.DiffuserConfig(
     horizon=8, unet=TINY_UNET,
     diffusion=dataclasses.replace(df.DiffuserConfig().diffusion, num_steps=4),
     value=MLPConfig(hidden_sizes=(16,), activation="mish"), value_time_dim=8,
     diffusion_optimizer=TINY_OPT, value_optimizer=TINY_OPT, num_samples=3, stop_grad_below=1,
-    batch_size=4, steps_per_call=2)
+    batch_size=4, steps_per_call=2, normalizer="")
 
 
 def _locomotion_data(obs_dim=11, act_dim=3) -> MethodData:
@@ -50,8 +51,23 @@ def _maze_data() -> MethodData:
     return MethodData(episodes, None, normalizers, "maze2d-umaze", "position", 0.99, 1.0, 1.0)
 
 
-def _train_and_evaluate(parts, env_name, key):
-    state = parts.init(key)
+@pytest.fixture(scope="module")
+def dd_hopper():
+    """A tiny DD on hopper-shaped data and its initial state (built once: U-Net init is most
+    of a test's time)."""
+    parts = dd.build_decision_diffuser(TINY_DD, _locomotion_data())
+    return parts, parts.init(jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="module")
+def diffuser_maze():
+    parts = df.build_diffuser(dataclasses.replace(TINY_DIFFUSER, control="waypoint"),
+                              _maze_data())
+    return parts, parts.init(jax.random.PRNGKey(0))
+
+
+def _train_and_evaluate(parts, env_name, key, state=None):
+    state = parts.init(key) if state is None else state
     state, metrics = parts.train_steps(state, jax.random.fold_in(key, 1))
     assert int(state.step) == 2
     assert metrics and all(np.isfinite(float(v)) for v in metrics.values()), metrics
@@ -64,9 +80,9 @@ def _train_and_evaluate(parts, env_name, key):
 
 
 @pytest.mark.slow
-def test_decision_diffuser_trains_and_evaluates_on_hopper(key):
-    parts = dd.build_decision_diffuser(TINY_DD, _locomotion_data())
-    _, metrics = _train_and_evaluate(parts, "hopper", key)
+def test_decision_diffuser_trains_and_evaluates_on_hopper(key, dd_hopper):
+    parts, state = dd_hopper
+    _, metrics = _train_and_evaluate(parts, "hopper", key, state)
     assert {"diffusion/loss", "inverse_dynamics/loss"} <= set(metrics)
 
 
@@ -78,22 +94,40 @@ def test_diffuser_trains_and_evaluates_value_guided_on_hopper(key):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["decision_diffuser", "diffuser"])
-def test_maze_methods_train_and_evaluate(key, method):
-    if method == "decision_diffuser":
-        parts = dd.build_decision_diffuser(TINY_DD, _maze_data())
-    else:
-        parts = df.build_diffuser(dataclasses.replace(TINY_DIFFUSER, control="waypoint",
-                                                      num_samples=1), _maze_data())
-    _train_and_evaluate(parts, "maze2d-umaze", key)
+def test_decision_diffuser_trains_and_evaluates_on_maze2d(key):
+    _train_and_evaluate(dd.build_decision_diffuser(TINY_DD, _maze_data()), "maze2d-umaze", key)
 
 
-def test_registry_and_config_errors():
-    assert get_method("decision_diffuser").config_type is dd.DecisionDiffuserConfig
+@pytest.mark.slow
+def test_diffuser_follows_its_plan_on_maze2d(key, diffuser_maze):
+    parts, state = diffuser_maze
+    _train_and_evaluate(parts, "maze2d-umaze", key, state)
+
+
+def test_registry_recipes_and_config_errors():
+    assert get_method("dd").config_type is dd.DecisionDiffuserConfig
     assert get_method("diffuser").config_type is df.DiffuserConfig
-    data = _locomotion_data()
+    data, maze = _locomotion_data(), _maze_data()
+    for method, spec in (("dd", dd.DecisionDiffuserConfig), ("diffuser", df.DiffuserConfig)):
+        for env_name in ("hopper", "maze2d-umaze"):
+            for budget in ("1.0", "cpu"):
+                cfg = spec(**recipes.method_config(method, env_name, budget))
+                (dd.validate_dd_config if method == "dd" else df.validate_diffuser_config)(cfg)
+        assert recipes.train_steps(method, "cpu") % cfg.steps_per_call == 0
+    # horizon 0: the maze's own plan length (and, for Diffuser, its number of levels).
+    maze_dd = dd.build_decision_diffuser(
+        dd.DecisionDiffuserConfig(**recipes.method_config("dd", "maze2d-umaze")), maze)
+    assert maze_dd.model.padded == 180
+    maze_df = df.build_diffuser(
+        df.DiffuserConfig(**recipes.method_config("diffuser", "maze2d-medium")),
+        maze._replace(env_name="maze2d-medium"))
+    assert maze_df.model.padded == 256 and maze_df.model.schedule.num_steps == 256
+    with pytest.raises(ConfigError, match="horizon=0"):
+        dd.make_decision_diffuser(dataclasses.replace(TINY_DD, horizon=0), data)
     with pytest.raises(ConfigError, match="horizon"):
         dd.make_decision_diffuser(dataclasses.replace(TINY_DD, horizon=1), data)
+    with pytest.raises(ConfigError, match="clip_denoised"):  # x0 clipping needs [-1, 1] data
+        dd.make_decision_diffuser(dataclasses.replace(TINY_DD, normalizer="gaussian"), data)
     with pytest.raises(ConfigError, match="control"):
         df.make_diffuser(dataclasses.replace(TINY_DIFFUSER, control="pd"), data)
     with pytest.raises(ConfigError, match="waypoint"):  # locomotion has no position layout
@@ -101,51 +135,40 @@ def test_registry_and_config_errors():
     with pytest.raises(ConfigError, match="horizon=6"):
         df.make_diffuser(dataclasses.replace(TINY_DIFFUSER, horizon=6,
                                              unet=UnetConfig(dim=16, dim_mults=(1, 2, 4))), data)
-    for name, recipe in dd.RECIPES.items():
-        assert dd.validate_dd_config(recipe) is recipe, name
-    for name, recipe in df.RECIPES.items():
-        assert df.validate_diffuser_config(recipe) is recipe, name
 
 
-def test_decision_diffuser_guidance_weight(key):
+def test_decision_diffuser_guidance_weight(key, dd_hopper):
     """w = 0: the plan ignores the return (the unconditional model); w = 1: the conditional
     sampler's plan; at DD's w = 1.2 the target return changes the plan."""
-    data = _locomotion_data(obs_dim=3, act_dim=2)
-
+    parts, state = dd_hopper
+    data = _locomotion_data()
     obs = jnp.asarray(data.train.observations[3])
-
-    def plans(**diffusion):
-        """Plans for target returns 0.1 and 0.9, same parameters and key."""
-        cfg = dataclasses.replace(TINY_DD, diffusion=dataclasses.replace(TINY_DD.diffusion,
-                                                                         **diffusion))
-        parts = dd.build_decision_diffuser(cfg, data)
-        state = parts.init(key)
-        plan = jax.jit(parts.plan)
-        return state, parts, [np.asarray(plan(state, obs, jnp.zeros(0), key, r))
-                              for r in (0.1, 0.9)]
-
-    state, built, w0 = plans(guidance_weight=0.0)
-    _, _, w1 = plans(guidance_weight=1.0)
-    _, _, conditional = plans(use_guidance=False)  # one pass with the condition on
-    _, _, w12 = plans(guidance_weight=1.2)
-    np.testing.assert_allclose(w0[0], w0[1], atol=1e-6)
-    np.testing.assert_allclose(w1[0], conditional[0], atol=1e-4)
-    np.testing.assert_allclose(w1[1], conditional[1], atol=1e-4)
-    assert np.max(np.abs(w12[0] - w12[1])) > 1e-3
+    plan = jax.jit(parts.plan)
+    plans = {w: [np.asarray(plan(state, obs, jnp.zeros(0), key, r, w)) for r in (0.1, 0.9)]
+             for w in (0.0, 1.0, 1.2)}
+    conditional = dd.build_decision_diffuser(  # one denoiser pass, with the condition on
+        dataclasses.replace(TINY_DD, diffusion=dataclasses.replace(TINY_DD.diffusion,
+                                                                   use_guidance=False)), data)
+    cond_plan = jax.jit(conditional.plan)
+    np.testing.assert_allclose(plans[0.0][0], plans[0.0][1], atol=1e-6)
+    for i, r in enumerate((0.1, 0.9)):
+        np.testing.assert_allclose(plans[1.0][i],
+                                   np.asarray(cond_plan(state, obs, jnp.zeros(0), key, r)),
+                                   atol=1e-4)
+    assert np.max(np.abs(plans[1.2][0] - plans[1.2][1])) > 1e-3
     # The unconditional plan by hand: the null condition in every denoiser call.
-    model = built.model
-    staged = model.denoiser(state.modules["diffusion"].ema_params)
+    staged = parts.model.denoiser(state.modules["diffusion"].ema_params)
     null = gd.StagedDenoiser(prepare=lambda n, c, u: staged.prepare(n, c, jnp.zeros_like(u)),
                              apply=staged.apply)
-    values = jnp.zeros((1, 8, 3)).at[0, 0].set(
-        data.normalizers.observations.normalize(jnp.asarray(data.train.observations[3])))
-    fixed = jnp.zeros((1, 8, 3), bool).at[0, 0].set(True)
-    by_hand = gd.ddpm_sample(null, model.schedule, key, shape=(1, 8, 3),
-                             cond=jnp.full((1, 1), 0.9), inpaint=gd.Inpaint(fixed, values),
-                             temperature=0.5)
-    np.testing.assert_allclose(w0[1], np.asarray(by_hand[0]), atol=1e-5)
+    shape = (1, TINY_DD.horizon, data.train.obs_dim)
+    values = jnp.zeros(shape).at[0, 0].set(data.normalizers.observations.normalize(obs))
+    fixed = jnp.zeros(shape, bool).at[0, 0].set(True)
+    by_hand = jax.jit(lambda: gd.ddpm_sample(
+        null, parts.model.schedule, key, shape=shape, cond=jnp.full((1, 1), 0.9),
+        inpaint=gd.Inpaint(fixed, values), temperature=0.5))()
+    np.testing.assert_allclose(plans[0.0][1], np.asarray(by_hand[0]), atol=1e-5)
     # The current observation is inpainted exactly.
-    np.testing.assert_array_equal(w12[0][0], np.asarray(values[0, 0]))
+    np.testing.assert_array_equal(plans[1.2][0][0], np.asarray(values[0, 0]))
 
 
 def _linear_dynamics_episodes(n=1200, length=40, seed=0):
@@ -187,13 +210,11 @@ def test_inverse_dynamics_recovers_a_linear_action(key):
     assert error < 0.05 * np.var(target), (error, np.var(target), metrics)
 
 
-def test_diffuser_inpaints_start_and_goal_exactly(key):
-    data = _maze_data()
-    parts = df.build_diffuser(dataclasses.replace(TINY_DIFFUSER, control="waypoint"), data)
-    state = parts.init(key)
+def test_diffuser_inpaints_start_and_goal_exactly(key, diffuser_maze):
+    parts, state = diffuser_maze
     obs, goal = jnp.asarray([0.3, -0.2, 0.5, 0.1]), jnp.asarray([1.5, 2.0])
     x, values = jax.jit(parts.plan)(state, obs, goal, key)
-    n = data.normalizers.observations
+    n = _maze_data().normalizers.observations
     assert x.shape == (3, 8, 6) and values.shape == (3,)
     np.testing.assert_array_equal(np.asarray(x[:, 0, :4]),
                                   np.broadcast_to(np.asarray(n.normalize(obs)), (3, 4)))

@@ -18,7 +18,8 @@ Everything reuses the stack's parts: `modules.sequence_diffusion` (U-Net, schedu
 samplers), the stack's inverse-dynamics MLP (`modules.action.make_action_mlp` without a goal),
 its optimiser / EMA update and its windowed data; `diffusion_common` holds what DD shares with
 Diffuser. Every hyper-parameter is a field of `DecisionDiffuserConfig`, its default the paper's
-(or its release's) value with the source beside it; `RECIPES` names the variants.
+(or its release's) value with the source beside it; `MAZE2D` and `CPU` are the overrides of the
+runner's recipes (registered with `recipes.register_recipe` under the method name "dd").
 """
 
 from __future__ import annotations
@@ -31,10 +32,11 @@ import jax.numpy as jnp
 
 from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
                                                     env_action, goal_observation,
-                                                    inpainted_goal_dims,
+                                                    inpainted_goal_dims, maze_settings,
                                                     make_modules_training, plan_fixed_mask,
-                                                    windowed_data)
+                                                    windowed_data, with_normalizers)
 from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
+from dstacks_jax.baselines.recipes import register_recipe
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
                                  OptimizerConfig, StackConfig, UnetConfig)
 from dstacks_jax.envs.evaluate import Policy
@@ -54,7 +56,7 @@ class DecisionDiffuserConfig:
     """Decision Diffuser hyper-parameters; defaults = the DD paper's locomotion setting (App. C)
     and its release (config/locomotion.py) where the paper is silent.
 
-    horizon: plan length H (DD: 100 for locomotion).
+    horizon: plan length H (DD: 100 for locomotion); 0 = the Maze2D layout's (`MAZE2D_SIZES`).
     unet: DD's temporal U-Net, dim 128, dim_mults (1, 4, 8), kernel 5 (release).
     diffusion: K = 200 levels, cosine schedule, epsilon prediction, x0 clipped (paper / release);
       condition dropout 0.25 and guidance weight w = 1.2 (release `condition_dropout`,
@@ -74,6 +76,8 @@ class DecisionDiffuserConfig:
       model is conditioned on are computed (release `termination_penalty` -100).
     goal_zero_rest: "position" goals: the non-goal observation dims (Maze2D velocities) are
       inpainted to 0 at the last position, as Diffuser's Maze2D target [x, y, 0, 0].
+    normalizer: "cdf" (release CDFNormalizer: per-dimension empirical CDF onto [-1, 1], which
+      x0 clipping assumes), refitted on the training split; "" = the data's own.
     compute_dtype: "float32" | "bfloat16" for the U-Net's convolutions and dense layers.
     The paper trains for 1e6 steps (release `n_train_steps`); the runner's step count sets it.
     """
@@ -91,34 +95,36 @@ class DecisionDiffuserConfig:
     target_return: float = 0.9
     termination_penalty: float = -100.0
     goal_zero_rest: bool = True
+    normalizer: str = "cdf"
     compute_dtype: str = "float32"
 
 
-RECIPES: dict[str, DecisionDiffuserConfig] = {
-    # DD's paper / release setting for D4RL locomotion.
-    "paper": DecisionDiffuserConfig(),
-    # Maze2D (DD's paper has none; the Decision Stacks paper compares DD there): the DS paper's
-    # Maze2D plan lengths (umaze 180, medium 256, large 300; its appendix), the rest as above.
-    "maze2d-umaze": DecisionDiffuserConfig(horizon=180),
-    "maze2d-medium": DecisionDiffuserConfig(horizon=256),
-    "maze2d-large": DecisionDiffuserConfig(horizon=300),
-    # A budget for a few CPU minutes: short plans, 20 levels, a small U-Net, EMA from step 100.
-    "cpu": DecisionDiffuserConfig(
-        horizon=16, unet=UnetConfig(dim=32, dim_mults=(1, 2, 4), kernel_size=5),
-        diffusion=dataclasses.replace(DecisionDiffuserConfig().diffusion, num_steps=20),
-        inverse_dynamics=MLPConfig(hidden_sizes=(128, 128)),
-        diffusion_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
-        inverse_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
-        batch_size=32, steps_per_call=10),
-}
+# Maze2D plan lengths (DD's paper has no Maze2D; the Decision Stacks paper compares DD there):
+# the DS paper's appendix, umaze 180, medium 256, large 300. Used where horizon = 0.
+MAZE2D_SIZES = {"maze2d-umaze": dict(horizon=180), "maze2d-medium": dict(horizon=256),
+                "maze2d-large": dict(horizon=300)}
+
+# Overrides of the defaults, by the runner's recipe names (`recipes.register_recipe`).
+MAZE2D = dict(horizon=0)
+# A budget for a few CPU minutes: short plans, 20 levels, a small U-Net, EMA from step 100.
+CPU = dict(horizon=16, unet=UnetConfig(dim=32, dim_mults=(1, 2, 4), kernel_size=5),
+           diffusion=dataclasses.replace(DecisionDiffuserConfig.diffusion, num_steps=20),
+           inverse_dynamics=MLPConfig(hidden_sizes=(128, 128)),
+           diffusion_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
+           inverse_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
+           batch_size=32, steps_per_call=10)
+TRAIN_STEPS = 1_000_000  # release n_train_steps
+CPU_TRAIN_STEPS = 200
 
 
 def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
     """Raises ConfigError naming the offending field."""
-    check_positive(cfg, "horizon", "batch_size", "steps_per_call")
-    if cfg.horizon < 2:
-        raise ConfigError(f"DecisionDiffuserConfig.horizon must be >= 2 (the action needs the "
-                          f"planned next observation), got {cfg.horizon}")
+    check_positive(cfg, "batch_size", "steps_per_call")
+    if isinstance(cfg.horizon, bool) or not isinstance(cfg.horizon, int) or cfg.horizon == 1 \
+            or cfg.horizon < 0:
+        raise ConfigError(f"DecisionDiffuserConfig.horizon must be an int >= 2 (the action "
+                          f"needs the planned next observation) or 0 (by Maze2D layout), got "
+                          f"{cfg.horizon!r}")
     d = cfg.diffusion
     check_choice(cfg, "diffusion.sampler", d.sampler, ("ddpm", "ddim"))
     check_choice(cfg, "inverse_dynamics.activation", cfg.inverse_dynamics.activation, ACTIVATIONS)
@@ -154,8 +160,9 @@ class DecisionDiffuserParts(NamedTuple):
     modules: {"diffusion", "inverse_dynamics"}: the two `Module`s trained side by side.
     model: the observation diffusion (`modules.sequence_diffusion.SequenceDiffusion`).
     plan(state, observation [obs_dim] env units, goal [goal_size] env units, key,
-      target_return=None) -> the plan [H, obs_dim] in model units (EMA parameters);
-      target_return (traced; None = the config's) conditions a "return" plan.
+      target_return=None, guidance_weight=None) -> the plan [H, obs_dim] in model units (EMA
+      parameters); target_return and guidance_weight (traced; None = the config's) set a
+      "return" plan's condition and guidance.
     action(state, plan [H, obs_dim]) -> [act_dim] env units: f(plan[0], plan[1]) (EMA).
     """
 
@@ -172,6 +179,9 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
                             ) -> DecisionDiffuserParts:
     """DD on `data` (see the module docstring)."""
     validate_dd_config(cfg)
+    if cfg.horizon == 0:
+        cfg = dataclasses.replace(cfg, **maze_settings("dd", data.env_name, MAZE2D_SIZES))
+    data = with_normalizers("dd", data, cfg.normalizer, cfg.diffusion.clip_denoised)
     obs_dim, act_dim, horizon = data.train.obs_dim, data.train.act_dim, cfg.horizon
     normalizers = data.normalizers
     goal_dims, rest_dims = inpainted_goal_dims("decision_diffuser", data, cfg.goal_zero_rest)
@@ -201,7 +211,8 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
         cfg.batch_size, cfg.steps_per_call)
 
     def plan(state: ModulesState, observation: jax.Array, goal: jax.Array, key: jax.Array,
-             target_return: float | jax.Array | None = None) -> jax.Array:
+             target_return: float | jax.Array | None = None,
+             guidance_weight: float | jax.Array | None = None) -> jax.Array:
         values = jnp.zeros((horizon, obs_dim), jnp.float32)
         values = values.at[0].set(normalizers.observations.normalize(
             jnp.asarray(observation, jnp.float32)))
@@ -210,7 +221,8 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
         if not returns:
             values = values.at[horizon - 1].set(goal_observation(normalizers, goal, rest_dims))
         params = state.modules["diffusion"].ema_params
-        return model.sample(params, values[None], fixed[None], cond, key)[0]
+        return model.sample(params, values[None], fixed[None], cond, key,
+                            guidance_weight=guidance_weight)[0]
 
     inverse = modules["inverse_dynamics"]
 
@@ -242,5 +254,8 @@ def make_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData) -> Off
     return OfflineMethod(init=parts.init, train_steps=parts.train_steps, policy=parts.policy)
 
 
-register(MethodSpec(name="decision_diffuser", config_type=DecisionDiffuserConfig,
+register(MethodSpec(name="dd", config_type=DecisionDiffuserConfig,
                     make_method=make_decision_diffuser))
+register_recipe("dd", {f.name: getattr(DecisionDiffuserConfig, f.name)
+                       for f in dataclasses.fields(DecisionDiffuserConfig)},
+                maze2d=MAZE2D, cpu=CPU, train_steps=TRAIN_STEPS, cpu_train_steps=CPU_TRAIN_STEPS)

@@ -20,7 +20,8 @@ Built from the stack's parts (`modules.sequence_diffusion`, the value-guided DDP
 `generative.diffusion`, `nets.mlp.MLP`, the stack's optimiser / EMA update and windowed data);
 `diffusion_common` holds what it shares with the Decision Diffuser. Every hyper-parameter is a
 field of `DiffuserConfig`, its default the paper's (or its release's) value with the source
-beside it; `RECIPES` names the variants.
+beside it; `MAZE2D`, `CPU` (registered as the runner's recipes of "diffuser") and `LOCOMOTION`
+are the named overrides.
 """
 
 from __future__ import annotations
@@ -35,10 +36,11 @@ import numpy as np
 
 from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
                                                     env_action, goal_observation,
-                                                    inpainted_goal_dims,
+                                                    inpainted_goal_dims, maze_settings,
                                                     make_modules_training, plan_fixed_mask,
-                                                    windowed_data)
+                                                    windowed_data, with_normalizers)
 from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
+from dstacks_jax.baselines.recipes import register_recipe
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
                                  OptimizerConfig, UnetConfig)
 from dstacks_jax.envs.evaluate import Policy
@@ -60,7 +62,9 @@ class DiffuserConfig:
     """Diffuser hyper-parameters; defaults = its release's hopper / walker2d locomotion setting
     (config/locomotion.py), the paper's App. C where it gives them.
 
-    horizon: 32 (locomotion; Maze2D 128 / 256 / 384 for umaze / medium / large: `RECIPES`).
+    horizon: 32 (locomotion); 0 = the Maze2D layout's, with its number of levels
+      (`MAZE2D_SIZES`: 128 / 256 / 384 steps and 64 / 256 / 256 levels for umaze / medium /
+      large, release config/maze2d.py).
     unet: dim 32, dim_mults (1, 2, 4, 8), kernel 5 (release TemporalUnet; Maze2D (1, 4, 8)).
     diffusion: 20 levels (Maze2D 64 / 256 / 256), cosine schedule, x0 prediction
       (`predict_epsilon` False), x0 not clipped for locomotion (clipped for Maze2D), no
@@ -87,6 +91,8 @@ class DiffuserConfig:
     goal_zero_rest: "position" goals: the non-goal observation dims (Maze2D velocities) are
       inpainted to 0 at the last position (Diffuser's target [x, y, 0, 0]).
     batch_size: 64 = the release's 32 x gradient_accumulate_every 2 (the same gradient).
+    normalizer: "gaussian" for locomotion (release GaussianNormalizer; Maze2D "minmax", its
+      LimitsNormalizer), refitted on the training split; "" = the data's own.
     The release trains the diffusion 1e6 steps (Maze2D 2e6) and the value 2e5 steps.
     """
 
@@ -112,49 +118,52 @@ class DiffuserConfig:
     goal_zero_rest: bool = True
     batch_size: int = 64
     steps_per_call: int = 100
+    normalizer: str = "gaussian"
     compute_dtype: str = "float32"
 
 
-def _maze2d(horizon: int, num_steps: int) -> DiffuserConfig:
-    """The release's Maze2D setting (config/maze2d.py)."""
-    return DiffuserConfig(
-        horizon=horizon, unet=UnetConfig(dim=32, dim_mults=(1, 4, 8), kernel_size=5),
-        diffusion=dataclasses.replace(DiffuserConfig().diffusion, num_steps=num_steps,
-                                      clip_denoised=True),
-        action_weight=1.0, control="waypoint", replan_every=0, num_samples=1)
+# Maze2D layouts where horizon = 0 (release config/maze2d.py): plan length and levels.
+MAZE2D_SIZES = {"maze2d-umaze": dict(horizon=128, num_steps=64),
+                "maze2d-medium": dict(horizon=256, num_steps=256),
+                "maze2d-large": dict(horizon=384, num_steps=256)}
 
-
-RECIPES: dict[str, DiffuserConfig] = {
-    # hopper / walker2d locomotion (release config/locomotion.py).
-    "paper": DiffuserConfig(),
-    # hopper-medium-expert: guide scale 1e-4, no guidance below level 4 (release override).
-    "hopper-medium-expert": DiffuserConfig(guide_scale=1e-4, stop_grad_below=4),
+# Overrides of the defaults, by the runner's recipe names (`recipes.register_recipe`).
+# Maze2D (release config/maze2d.py): U-Net dim_mults (1, 4, 8), x0 clipped, action weight 1,
+# the min-max normaliser, one plan followed by the waypoint controller (scripts/plan_maze2d.py).
+MAZE2D = dict(horizon=0, unet=UnetConfig(dim=32, dim_mults=(1, 4, 8), kernel_size=5),
+              diffusion=dataclasses.replace(DiffuserConfig.diffusion, clip_denoised=True),
+              action_weight=1.0, normalizer="minmax", control="waypoint", replan_every=0,
+              num_samples=1)
+# Locomotion datasets with their own release overrides (the runner's recipes have one
+# locomotion setting; these are for an experiment that sets them).
+LOCOMOTION = {
+    # hopper-medium-expert: guide scale 1e-4, no guidance below level 4.
+    "hopper-medium-expert": dict(guide_scale=1e-4, stop_grad_below=4),
     # halfcheetah: horizon 4, dim_mults (1, 4, 8), guide scale 1e-3, no guidance below level 4
-    # (release override; its U-Net there also has attention, which this U-Net has not).
-    "halfcheetah": DiffuserConfig(horizon=4, unet=UnetConfig(dim=32, dim_mults=(1, 4, 8)),
-                                  guide_scale=1e-3, stop_grad_below=4),
-    "maze2d-umaze": _maze2d(128, 64),
-    "maze2d-medium": _maze2d(256, 256),
-    "maze2d-large": _maze2d(384, 256),
-    # A budget for a few CPU minutes: 16-step plans, 10 levels, 8 plans per decision.
-    "cpu": DiffuserConfig(
-        horizon=16, unet=UnetConfig(dim=16, dim_mults=(1, 2, 4), kernel_size=5),
-        diffusion=dataclasses.replace(DiffuserConfig().diffusion, num_steps=10),
-        value=MLPConfig(hidden_sizes=(128, 128), activation="mish"), num_samples=8,
-        stop_grad_below=1,
-        diffusion_optimizer=dataclasses.replace(_DIFFUSER_OPTIMIZER, ema_start=100),
-        value_optimizer=dataclasses.replace(_DIFFUSER_OPTIMIZER, ema_start=100),
-        batch_size=32, steps_per_call=10),
+    # (the release's U-Net there also has attention, which this U-Net has not).
+    "halfcheetah": dict(horizon=4, unet=UnetConfig(dim=32, dim_mults=(1, 4, 8)),
+                        guide_scale=1e-3, stop_grad_below=4),
 }
+# A budget for a few CPU minutes: 16-step plans, 10 levels, 8 plans per decision.
+CPU = dict(horizon=16, unet=UnetConfig(dim=16, dim_mults=(1, 2, 4), kernel_size=5),
+           diffusion=dataclasses.replace(DiffuserConfig.diffusion, num_steps=10),
+           value=MLPConfig(hidden_sizes=(128, 128), activation="mish"), num_samples=8,
+           stop_grad_below=1,
+           diffusion_optimizer=dataclasses.replace(_DIFFUSER_OPTIMIZER, ema_start=100),
+           value_optimizer=dataclasses.replace(_DIFFUSER_OPTIMIZER, ema_start=100),
+           batch_size=32, steps_per_call=10)
+TRAIN_STEPS = 1_000_000  # release n_train_steps of the diffusion (Maze2D 2e6; the value 2e5)
+CPU_TRAIN_STEPS = 200
 
 
 def validate_diffuser_config(cfg: DiffuserConfig) -> DiffuserConfig:
     """Raises ConfigError naming the offending field."""
-    check_positive(cfg, "horizon", "batch_size", "steps_per_call", "num_samples",
-                   "value_time_dim")
+    check_positive(cfg, "batch_size", "steps_per_call", "num_samples", "value_time_dim")
     name = "DiffuserConfig"
-    if cfg.horizon < 2:
-        raise ConfigError(f"{name}.horizon must be >= 2, got {cfg.horizon}")
+    if isinstance(cfg.horizon, bool) or not isinstance(cfg.horizon, int) or cfg.horizon == 1 \
+            or cfg.horizon < 0:
+        raise ConfigError(f"{name}.horizon must be an int >= 2 or 0 (by Maze2D layout), got "
+                          f"{cfg.horizon!r}")
     if cfg.value_time_dim % 2:
         raise ConfigError(f"{name}.value_time_dim must be even, got {cfg.value_time_dim}")
     check_choice(cfg, "control", cfg.control, CONTROLS)
@@ -248,6 +257,11 @@ def _value_module(cfg: DiffuserConfig, net: ValueNet, model: SequenceDiffusion,
 def build_diffuser(cfg: DiffuserConfig, data: MethodData) -> DiffuserParts:
     """Diffuser on `data` (see the module docstring)."""
     validate_diffuser_config(cfg)
+    if cfg.horizon == 0:
+        size = maze_settings("diffuser", data.env_name, MAZE2D_SIZES)
+        cfg = dataclasses.replace(cfg, horizon=size["horizon"], diffusion=dataclasses.replace(
+            cfg.diffusion, num_steps=size["num_steps"]))
+    data = with_normalizers("diffuser", data, cfg.normalizer, cfg.diffusion.clip_denoised)
     obs_dim, act_dim, horizon = data.train.obs_dim, data.train.act_dim, cfg.horizon
     channels = obs_dim + act_dim
     normalizers = data.normalizers
@@ -400,3 +414,6 @@ def make_diffuser(cfg: DiffuserConfig, data: MethodData) -> OfflineMethod:
 
 
 register(MethodSpec(name="diffuser", config_type=DiffuserConfig, make_method=make_diffuser))
+register_recipe("diffuser", {f.name: getattr(DiffuserConfig, f.name)
+                             for f in dataclasses.fields(DiffuserConfig)},
+                maze2d=MAZE2D, cpu=CPU, train_steps=TRAIN_STEPS, cpu_train_steps=CPU_TRAIN_STEPS)

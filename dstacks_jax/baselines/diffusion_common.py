@@ -4,8 +4,9 @@ Both are built from the stack's parts: each of their networks (a trajectory diff
 inverse-dynamics MLP, a value function) is a `Module` whose loss reads a `Window`, and each is
 updated by the stack's own `train.make_module_update` (Adam on the flat parameter vector, EMA,
 non-finite updates dropped). This file adds what a method around them needs: the windowed data
-of a `MethodData`, init / train_steps over named modules, and the start / goal inpainting of a
-plan (Maze2D: the current observation at position 0, the target at the last position).
+of a `MethodData` under the method's own normaliser, init / train_steps over named modules,
+and the start / goal inpainting of a plan (Maze2D: the current observation at position 0, the
+target at the last position).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from jax.flatten_util import ravel_pytree
 
 from dstacks_jax.baselines.method import MethodData, check_goal_kind
 from dstacks_jax.configs import ConfigError, OptimizerConfig
-from dstacks_jax.data.normalizers import DataNormalizers
+from dstacks_jax.data.normalizers import NORMALIZERS, DataNormalizers, fit_data_normalizers
 from dstacks_jax.data.windows import WindowedDataset, make_windowed_dataset, sample_batch
 from dstacks_jax.modules.base import Module, Window
 from dstacks_jax.train import ModuleState, make_module_update, make_optimizer
@@ -33,6 +34,37 @@ class ModulesState:
 
     step: jax.Array
     modules: dict
+
+
+def with_normalizers(method: str, data: MethodData, kind: str, clip_denoised: bool
+                     ) -> MethodData:
+    """`data` with observation / action normalisers of `kind` refitted on data.train (the
+    scales and goal dims kept); kind "" keeps the data's own. A method's recipe names the
+    normaliser its paper used, whatever the pipeline fitted for other methods. clip_denoised
+    (plans clipped to [-1, 1]) needs a normaliser onto [-1, 1]: a Gaussian one is a
+    ConfigError."""
+    n = data.normalizers
+    if kind:
+        if kind not in NORMALIZERS:
+            raise ConfigError(f"{method}: normalizer={kind!r} is not one of "
+                              f"{sorted(NORMALIZERS)} (or '' for the data's own)")
+        n = fit_data_normalizers(data.train, kind, reward_scale=n.reward_scale,
+                                 returns_scale=n.returns_scale, goal_obs_dims=n.goal_obs_dims)
+    if clip_denoised and "gaussian" in (n.observations.kind, n.actions.kind):
+        raise ConfigError(f"{method}: diffusion.clip_denoised clips plans to [-1, 1], which "
+                          f"needs a normaliser onto [-1, 1] ('cdf' or 'minmax'), got "
+                          f"{n.observations.kind!r} / {n.actions.kind!r}")
+    return data._replace(normalizers=n)
+
+
+def maze_settings(method: str, env_name: str, table: Mapping[str, dict]) -> dict:
+    """The entry of `table` (Maze2D layout name -> that maze's settings, e.g. its plan length)
+    for env_name ("maze2d-umaze", "maze2d-medium-dense", ...); ConfigError when it has none."""
+    for name in sorted(table, key=len, reverse=True):
+        if env_name.startswith(name):
+            return dict(table[name])
+    raise ConfigError(f"{method}: horizon=0 takes the plan length from the Maze2D layout, but "
+                      f"{env_name!r} is none of {sorted(table)}; set horizon")
 
 
 def windowed_data(data: MethodData, horizon: int, *, gamma: float | None = None,
