@@ -166,7 +166,10 @@ def test_decision_diffuser_guidance_weight(key, dd_hopper):
     by_hand = jax.jit(lambda: gd.ddpm_sample(
         null, parts.model.schedule, key, shape=shape, cond=jnp.full((1, 1), 0.9),
         inpaint=gd.Inpaint(fixed, values), temperature=0.5))()
-    np.testing.assert_allclose(plans[0.0][1], np.asarray(by_hand[0]), atol=1e-5)
+    # Up to float rounding (the guided pass runs both halves in one batch of 2): far closer
+    # than the unconditional plan is to the conditional one.
+    np.testing.assert_allclose(plans[0.0][1], np.asarray(by_hand[0]), atol=1e-3)
+    assert np.max(np.abs(plans[0.0][1] - plans[1.0][1])) > 2e-2
     # The current observation is inpainted exactly.
     np.testing.assert_array_equal(plans[1.2][0][0], np.asarray(values[0, 0]))
 

@@ -1,4 +1,4 @@
-"""Decision Diffuser (Ajay et al. 2023): observation-only trajectory diffusion plus inverse dynamics.
+"""Decision Diffuser (Ajay et al. 2023): observation-only plan diffusion plus inverse dynamics.
 
 A temporal U-Net diffuses a plan of observations o_0..o_{H-1} (epsilon prediction, cosine
 schedule, x0 clipped to [-1, 1], the current observation inpainted at position 0, in training
@@ -184,7 +184,7 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
     data = with_normalizers("dd", data, cfg.normalizer, cfg.diffusion.clip_denoised)
     obs_dim, act_dim, horizon = data.train.obs_dim, data.train.act_dim, cfg.horizon
     normalizers = data.normalizers
-    goal_dims, rest_dims = inpainted_goal_dims("decision_diffuser", data, cfg.goal_zero_rest)
+    goal_dims, rest_dims = inpainted_goal_dims("dd", data, cfg.goal_zero_rest)
     returns = goal_dims is None
     # A "position" goal is inpainted: no condition to guide with.
     dcfg = (cfg.diffusion if returns else

@@ -217,9 +217,10 @@ class DiffuserParts(NamedTuple):
 
     modules: {"diffusion"} (+ {"value"} for "return" goals), trained side by side.
     model: the trajectory diffusion over [o, a] rows; value_net: the ValueNet (or None).
-    plan(state, observation [obs_dim] env units, goal [goal_size] env units, key) ->
-      (plans [num_samples, H, obs_dim + act_dim] model units, values [num_samples]; zeros
-      without a value function), the highest-valued plan first. EMA parameters.
+    plan(state, observation [obs_dim] env units, goal [goal_size] env units, key,
+      guide_scale=None) -> (plans [num_samples, H, obs_dim + act_dim] model units, values
+      [num_samples]; zeros without a value function), the highest-valued plan first (EMA
+      parameters); guide_scale (traced; None = the config's) for sweeps.
     """
 
     init: Callable
@@ -302,7 +303,8 @@ def build_diffuser(cfg: DiffuserConfig, data: MethodData) -> DiffuserParts:
                                               cfg.steps_per_call)
     samples = cfg.num_samples
 
-    def plan(state: ModulesState, observation: jax.Array, goal: jax.Array, key: jax.Array):
+    def plan(state: ModulesState, observation: jax.Array, goal: jax.Array, key: jax.Array,
+             guide_scale: float | jax.Array | None = None):
         values = jnp.zeros((horizon, channels), jnp.float32)
         values = values.at[0, :obs_dim].set(normalizers.observations.normalize(
             jnp.asarray(observation, jnp.float32)))
@@ -320,9 +322,11 @@ def build_diffuser(cfg: DiffuserConfig, data: MethodData) -> DiffuserParts:
             x = gd.ddpm_sample(denoiser, model.schedule, key, **common)
             return x, jnp.zeros((samples,), jnp.float32)
         value_params = state.modules["value"].ema_params
+        value_fn = lambda x, k: value_net.apply(value_params, x, k)  # noqa: E731
         x, v = gd.value_guided_ddpm_sample(
-            denoiser, model.schedule, key, value_fn=lambda x, k: value_net.apply(value_params, x, k),
-            guide_scale=cfg.guide_scale, num_guide_steps=cfg.num_guide_steps,
+            denoiser, model.schedule, key, value_fn=value_fn,
+            guide_scale=cfg.guide_scale if guide_scale is None else guide_scale,
+            num_guide_steps=cfg.num_guide_steps,
             stop_grad_below=cfg.stop_grad_below,
             scale_grad_by_variance=cfg.scale_grad_by_variance, **common)
         order = jnp.argsort(-v)

@@ -545,7 +545,9 @@ def value_guided_ddpm_sample(
 
     def step(x, k):
         k_vec = jnp.full((batch,), k, dtype=jnp.int32)
-        factor = jnp.exp(schedule.posterior_log_variance_clipped[k]) if scale_grad_by_variance else 1.0
+        factor = 1.0
+        if scale_grad_by_variance:
+            factor = jnp.exp(schedule.posterior_log_variance_clipped[k])
         factor = jnp.where(k < stop_grad_below, 0.0, factor)
         for _ in range(int(num_guide_steps)):
             move = _scale(guide_scale, x, "guide_scale") * factor * value_grad(x, k_vec)
