@@ -23,7 +23,8 @@ from absl import app, flags
 
 from benchmarks import common
 from dstacks_jax.checkpoints import load_checkpoint, stack_params
-from dstacks_jax.experiment import load_experiment_config, make_experiment_env, parse_experiment
+from dstacks_jax.experiment.environment import make_experiment_env
+from dstacks_jax.experiment.spec import load_experiment_config, parse_experiment
 from dstacks_jax.stack import DecisionStack
 
 flags.DEFINE_string("run_workdir", None, "Work directory of a trained run (its checkpoints/).")

@@ -80,7 +80,7 @@ _LAST_TRAINED: list = []  # (stack, state) of the last _train(), for `run`
 
 
 def _train() -> str:
-    from dstacks_jax.experiment import train_experiment
+    from dstacks_jax.experiment.training import train_experiment
 
     workdir = _workdir("train")
     if FLAGS.overwrite and os.path.isdir(workdir):
@@ -103,7 +103,8 @@ def _train() -> str:
 
 def _evaluate_workdir(workdir: str, stack=None, params=None, step=None) -> None:
     from dstacks_jax.checkpoints import load_checkpoint, stack_params
-    from dstacks_jax.experiment import evaluate_stack, parse_experiment
+    from dstacks_jax.experiment.evaluation import evaluate_stack
+    from dstacks_jax.experiment.spec import parse_experiment
 
     experiment, _ = parse_experiment(FLAGS.config)
     if stack is None:
@@ -118,7 +119,7 @@ def _evaluate_workdir(workdir: str, stack=None, params=None, step=None) -> None:
 
 def _run_all() -> None:
     from dstacks_jax.checkpoints import stack_params
-    from dstacks_jax.experiment import parse_experiment
+    from dstacks_jax.experiment.spec import parse_experiment
 
     workdir = _train()
     experiment, _ = parse_experiment(FLAGS.config)
@@ -129,7 +130,7 @@ def _run_all() -> None:
 
 def _evaluate() -> None:
     from dstacks_jax.checkpoints import load_stack_from_modules
-    from dstacks_jax.experiment import parse_experiment
+    from dstacks_jax.experiment.spec import parse_experiment
 
     roles = ("observation", "reward", "action")
     module_dirs = {r: FLAGS[f"{r}_checkpoint"].value for r in roles

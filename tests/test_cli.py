@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dstacks_jax.configs import ConfigError, EnvConfig, ExperimentConfig
-from dstacks_jax.experiment import occlude_for_env
+from dstacks_jax.experiment.datasets import occlude_for_env
 from dstacks_jax.monitoring import read_scalars
 from dstacks_jax.testing import synthetic_episodes
 
@@ -113,7 +113,7 @@ def test_pomdp_experiments_occlude_the_dataset_like_the_env():
 
 def test_compositional_experiments_map_dataset_forces_to_transformed_actions():
     from dstacks_jax.envs import make
-    from dstacks_jax.experiment import transform_actions_for_env
+    from dstacks_jax.experiment.datasets import transform_actions_for_env
 
     episodes = synthetic_episodes(obs_dim=4, act_dim=2, goal_dim=2)
     experiment = ExperimentConfig(env=EnvConfig(name="maze2d-umaze", action_transform="rotate30"))

@@ -357,7 +357,7 @@ def test_cli_dispatch_hdf5_layout_and_registry(policy_dir, tmp_path, monkeypatch
 
 
 def test_experiment_files_and_config_errors():
-    from dstacks_jax.experiment import load_experiment_module
+    from dstacks_jax.experiment.spec import load_experiment_module
 
     for env in ("hopper", "walker2d", "halfcheetah"):
         module = load_experiment_module(os.path.join(EXPERIMENTS, f"{env}.py"))

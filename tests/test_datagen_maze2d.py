@@ -207,7 +207,7 @@ def test_config_validation():
 
 
 def _experiment(name):
-    from dstacks_jax.experiment import load_experiment_module
+    from dstacks_jax.experiment.spec import load_experiment_module
 
     return load_experiment_module(os.path.join(EXPERIMENTS, name + ".py"))
 

@@ -29,8 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dstacks_jax.experiment import (build_stack_config, load_experiment_module, occlude_for_env,
-                                    parse_experiment, prepare_datasets)
+from dstacks_jax.experiment.datasets import occlude_for_env, prepare_datasets
+from dstacks_jax.experiment.spec import build_stack_config, load_experiment_module, parse_experiment
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.testing import synthetic_episodes
 from dstacks_jax.train import init_train_state, make_train_step

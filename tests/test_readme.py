@@ -63,7 +63,7 @@ def test_every_documented_command_has_a_valid_config():
     """Each documented command's experiment file and argument build a config, its overrides name
     real keys, and run / train / evaluate configs pass the experiment parser (the runs
     themselves are the end-to-end tests' job)."""
-    from dstacks_jax.experiment import load_experiment_config, parse_experiment
+    from dstacks_jax.experiment.spec import load_experiment_config, parse_experiment
 
     commands = _documented_dstacks_commands()
     assert len(commands) >= 40

@@ -108,8 +108,9 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
     from dstacks_jax.checkpoints import load_checkpoint
     from dstacks_jax.data.episodes import split_by_episode
     from dstacks_jax.envs import plots
-    from dstacks_jax.experiment import (adapt_dataset_to_env, load_experiment_episodes,
-                                        make_experiment_env, parse_experiment)
+    from dstacks_jax.experiment.datasets import adapt_dataset_to_env, load_experiment_episodes
+    from dstacks_jax.experiment.environment import make_experiment_env
+    from dstacks_jax.experiment.spec import parse_experiment
 
     experiment, _ = parse_experiment(config)
     _check_same_run(config, workdir)

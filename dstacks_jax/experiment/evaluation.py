@@ -1,0 +1,93 @@
+"""Evaluating a trained stack in an experiment's env: eval.json, plots, TensorBoard scalars."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+from dstacks_jax.configs import ConfigError, ExperimentConfig
+from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
+from dstacks_jax.stack import DecisionStack
+
+EVAL_FILE = "eval.json"
+
+
+def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentConfig,
+                   workdir: str | None = None, step: int | None = None, *,
+                   progress: bool = False) -> dict:
+    """Batched closed-loop evaluation; writes eval.json (and plots) into `workdir` if given, and
+    score_mean / score_stderr / return_mean to its TensorBoard log at training `step` if given.
+
+    progress: a bar on stderr over the rollout's time steps (host callbacks from the scan).
+    """
+    from dstacks_jax.envs.evaluate import make_evaluate
+    from dstacks_jax.monitoring.progress import Progress
+
+    env = make_experiment_env(experiment)
+    cfg = stack.config
+    if env.observation_size != cfg.obs_dim or env.action_size != cfg.act_dim:
+        raise ConfigError(
+            f"env {env_name_for(experiment)} has observation/action sizes "
+            f"({env.observation_size}, {env.action_size}) but the stack was trained on "
+            f"({cfg.obs_dim}, {cfg.act_dim})")
+    ecfg = experiment.eval
+    policy = stack.as_policy(params, ecfg.target_return)
+    bar = Progress(ecfg.max_steps or env.episode_length, "evaluate", enabled=progress)
+    run = make_evaluate(policy, env, ecfg.num_episodes, max_steps=ecfg.max_steps or None,
+                        backend=ecfg.backend, return_trajectories=True,
+                        progress=bar if progress else None)
+    start = time.perf_counter()
+    with bar:
+        result = run(jax.random.PRNGKey(ecfg.seed))
+    wall = time.perf_counter() - start
+    report = {
+        "env": env_name_for(experiment), "step": step, "num_episodes": ecfg.num_episodes,
+        "eval_seed": ecfg.seed, "backend": result.backend,
+        "device": str(jax.devices()[0].device_kind), "wall_time_s": wall,
+        "returns": [float(r) for r in result.returns],
+        "lengths": [int(n) for n in result.lengths],
+        "scores": [float(s) for s in result.scores],
+        "score_mean": result.score_mean, "score_stderr": result.score_stderr,
+        "return_mean": float(np.mean(result.returns)),
+    }
+    if workdir is not None:
+        os.makedirs(workdir, exist_ok=True)
+        with open(os.path.join(workdir, EVAL_FILE), "w") as f:
+            json.dump(report, f, indent=2)
+        _plot_evaluation(workdir, experiment, result, report)
+        if step is not None:
+            _log_evaluation(workdir, report)
+    return report
+
+
+def _log_evaluation(workdir: str, report: dict) -> None:
+    """eval/score_mean, eval/score_stderr, eval/return_mean at the training step (a new event
+    file next to the training ones, without a SessionLog START: it must purge nothing)."""
+    from dstacks_jax.loop import TENSORBOARD_DIR
+    from dstacks_jax.monitoring.tensorboard import SummaryWriter
+
+    with SummaryWriter(os.path.join(workdir, TENSORBOARD_DIR)) as writer:
+        writer.scalars({f"eval/{k}": report[k]
+                        for k in ("score_mean", "score_stderr", "return_mean")}, report["step"])
+
+
+def _plot_evaluation(workdir: str, experiment: ExperimentConfig, result, report: dict) -> None:
+    from dstacks_jax.envs import plots
+
+    name = report["env"]
+    label = experiment.data.name or name
+    fig = plots.plot_score_bars({label: (report["score_mean"], report["score_stderr"])},
+                                title=f"{label}: {report['num_episodes']} episodes")
+    fig.savefig(os.path.join(workdir, "scores.png"), dpi=100)
+    if name.startswith("maze2d") and result.trajectories is not None:
+        count = min(experiment.eval.save_trajectories, experiment.eval.num_episodes)
+        traj = result.trajectories
+        xys = [np.asarray(traj.observations[i, :, :2]) for i in range(count)]
+        goals = [np.asarray(traj.goals[i]) for i in range(count)]
+        titles = [f"score {report['scores'][i]:.0f}" for i in range(count)]
+        fig = plots.plot_rollouts(name, xys, goals, titles)
+        fig.savefig(os.path.join(workdir, "rollouts.png"), dpi=100)
