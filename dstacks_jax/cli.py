@@ -1,15 +1,19 @@
 """The `dstacks` command: `dstacks <run|train|evaluate|datagen> --config FILE [--config.x=y ...]`.
 
 Thin on purpose: parse flags (absl + ml_collections config_flags, config locked so unknown keys
-fail), call one library function, turn user errors into a message and exit code 2.
+fail), read them once into `Options`, call the command's function from `COMMANDS` (one library
+call each), turn user errors into a message and exit code 2.
 """
 
 from __future__ import annotations
 
 import ast
+import dataclasses
 import os
 import shutil
 import sys
+import types
+from typing import Any, Callable, Mapping
 
 from absl import app, flags, logging
 from ml_collections import config_flags
@@ -18,31 +22,58 @@ from dstacks_jax.checkpoints import CheckpointError
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.data.episodes import DatasetError
 
-COMMANDS = {
-    "run": "generate/find the data, train, evaluate on many seeds, write results",
-    "train": "train the three modules of an experiment (resumes in --workdir)",
-    "evaluate": "evaluate the latest checkpoint in --workdir",
-    "datagen": "generate an offline dataset (experiments/datagen/<name>.py)",
-}
 USER_ERRORS = (ConfigError, DatasetError, CheckpointError, FileNotFoundError)
 USAGE_EXIT = 2
+MODULE_ROLES = ("observation", "reward", "action")
 
-FLAGS = flags.FLAGS
-config_flags.DEFINE_config_file("config", None, "experiment file (a get_config() module)",
-                                lock_config=True)
-flags.DEFINE_string("workdir", None, "work directory (default: workdirs/<config file name>)")
-flags.DEFINE_bool("overwrite", False, "delete the work directory first instead of resuming")
-flags.DEFINE_bool("progress", True, "progress bars on stderr for data generation, training and "
-                  "evaluation (--noprogress or --progress=false: off)")
-for _role in ("observation", "reward", "action"):
-    flags.DEFINE_string(f"{_role}_checkpoint", None,
-                        f"evaluate: take the {_role} module from this checkpoint directory")
+
+def _define_flags() -> None:
+    """Registers the command's flags with absl's flag registry (once, on import)."""
+    config_flags.DEFINE_config_file("config", None, "experiment file (a get_config() module)",
+                                    lock_config=True)
+    flags.DEFINE_string("workdir", None, "work directory (default: workdirs/<config file name>)")
+    flags.DEFINE_bool("overwrite", False, "delete the work directory first instead of resuming")
+    flags.DEFINE_bool("progress", True, "progress bars on stderr for data generation, training "
+                      "and evaluation (--noprogress or --progress=false: off)")
+    for role in MODULE_ROLES:
+        flags.DEFINE_string(f"{role}_checkpoint", None,
+                            f"evaluate: take the {role} module from this checkpoint directory")
+
+
+_define_flags()
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """The parsed command line, as every command receives it.
+
+    Attributes:
+      config: the experiment ConfigDict of --config (locked: unknown keys fail).
+      workdir: --workdir, else workdirs/<config file name>.
+      overwrite: delete the work directory before training instead of resuming.
+      progress: progress bars on stderr.
+      module_checkpoints: role -> checkpoint directory of the --<role>_checkpoint flags given.
+    """
+
+    config: Any
+    workdir: str
+    overwrite: bool
+    progress: bool
+    module_checkpoints: Mapping[str, str]
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """One `dstacks <name>` command: its line in the usage text and the function it runs."""
+
+    summary: str
+    run: Callable[[Options], None]
 
 
 def _usage() -> str:
     lines = ["usage: dstacks <command> --config FILE [--config.KEY=VALUE ...] [--workdir DIR]",
              "commands:"]
-    lines += [f"  {name:8s} {text}" for name, text in COMMANDS.items()]
+    lines += [f"  {name:8s} {command.summary}" for name, command in COMMANDS.items()]
     return "\n".join(lines)
 
 
@@ -53,7 +84,7 @@ def _fail(message: str) -> None:
 
 def _parse_flags(argv: list[str]) -> list[str]:
     try:
-        return FLAGS(argv)
+        return flags.FLAGS(argv)
     except (flags.Error, KeyError, AttributeError, TypeError, ValueError) as e:
         _fail(f"{_flag_error_text(e)}\n{_usage()}")
 
@@ -69,21 +100,26 @@ def _flag_error_text(error: Exception) -> str:
     return text.replace("\n", " ")
 
 
-def _workdir(command: str) -> str:
-    if FLAGS.workdir:
-        return os.path.expanduser(FLAGS.workdir)
-    name = os.path.splitext(os.path.basename(FLAGS["config"].config_filename))[0]
-    return os.path.join("workdirs", name.split(":")[0])
+def _read_options(flag_values: flags.FlagValues) -> Options:
+    """The Options of parsed flags (--config must be set)."""
+    if flag_values.workdir:
+        workdir = os.path.expanduser(flag_values.workdir)
+    else:
+        name = os.path.splitext(os.path.basename(flag_values["config"].config_filename))[0]
+        workdir = os.path.join("workdirs", name.split(":")[0])
+    checkpoints = {role: flag_values[f"{role}_checkpoint"].value for role in MODULE_ROLES
+                   if flag_values[f"{role}_checkpoint"].value}
+    return Options(config=flag_values.config, workdir=workdir, overwrite=flag_values.overwrite,
+                   progress=flag_values.progress,
+                   module_checkpoints=types.MappingProxyType(checkpoints))
 
 
-_LAST_TRAINED: list = []  # (stack, state) of the last _train(), for `run`
-
-
-def _train() -> str:
+def _train(options: Options) -> tuple:
+    """Trains the experiment in options.workdir; (stack, train state) at the last step."""
     from dstacks_jax.experiment.training import train_experiment
 
-    workdir = _workdir("train")
-    if FLAGS.overwrite and os.path.isdir(workdir):
+    workdir = options.workdir
+    if options.overwrite and os.path.isdir(workdir):
         shutil.rmtree(workdir)
 
     def on_log(record: dict) -> None:
@@ -93,77 +129,90 @@ def _train() -> str:
               flush=True)
 
     # With progress on, the bar carries the losses; a line per log step would break its redraws.
-    stack, state = train_experiment(FLAGS.config, workdir,
-                                    on_log=None if FLAGS.progress else on_log,
-                                    show_progress=FLAGS.progress)
-    print(f"trained to step {int(state.step)}; checkpoints in {os.path.join(workdir, 'checkpoints')}")
-    _LAST_TRAINED[:] = [stack, state]
-    return workdir
+    stack, state = train_experiment(options.config, workdir,
+                                    on_log=None if options.progress else on_log,
+                                    show_progress=options.progress)
+    checkpoints = os.path.join(workdir, "checkpoints")
+    print(f"trained to step {int(state.step)}; checkpoints in {checkpoints}")
+    return stack, state
 
 
-def _evaluate_workdir(workdir: str, stack=None, params=None, step=None) -> None:
+def _evaluate_workdir(options: Options, stack=None, params=None, step=None) -> None:
+    """Evaluates `stack` (default: the latest checkpoint in the work dir) and prints the score."""
     from dstacks_jax.checkpoints import load_checkpoint, stack_params
     from dstacks_jax.experiment.evaluation import evaluate_stack
     from dstacks_jax.experiment.spec import parse_experiment
 
-    experiment, _ = parse_experiment(FLAGS.config)
+    workdir = options.workdir
+    experiment, _ = parse_experiment(options.config)
     if stack is None:
         stack, state, _, meta = load_checkpoint(os.path.join(workdir, "checkpoints"))
         params, step = stack_params(state, experiment.eval.use_ema), meta["step"]
-    report = evaluate_stack(stack, params, experiment, workdir, step, progress=FLAGS.progress)
+    report = evaluate_stack(stack, params, experiment, workdir, step, progress=options.progress)
     print(f"{report['env']}: normalised score {report['score_mean']:.1f} "
           f"+- {report['score_stderr']:.1f} over {report['num_episodes']} episodes "
           f"({report['wall_time_s']:.0f} s, {report['backend']} physics); "
           f"{os.path.join(workdir, 'eval.json')}")
 
 
-def _run_all() -> None:
+def _run_command(options: Options) -> None:
     from dstacks_jax.checkpoints import stack_params
     from dstacks_jax.experiment.spec import parse_experiment
 
-    workdir = _train()
-    experiment, _ = parse_experiment(FLAGS.config)
-    stack, state = _LAST_TRAINED
-    _evaluate_workdir(workdir, stack, stack_params(state, experiment.eval.use_ema),
+    stack, state = _train(options)
+    experiment, _ = parse_experiment(options.config)
+    _evaluate_workdir(options, stack, stack_params(state, experiment.eval.use_ema),
                       int(state.step))
 
 
-def _evaluate() -> None:
+def _train_command(options: Options) -> None:
+    _train(options)
+
+
+def _evaluate_command(options: Options) -> None:
     from dstacks_jax.checkpoints import load_stack_from_modules
     from dstacks_jax.experiment.spec import parse_experiment
 
-    roles = ("observation", "reward", "action")
-    module_dirs = {r: FLAGS[f"{r}_checkpoint"].value for r in roles
-                   if FLAGS[f"{r}_checkpoint"].value}
-    if not module_dirs:
-        _evaluate_workdir(_workdir("evaluate"))
+    if not options.module_checkpoints:
+        _evaluate_workdir(options)
         return
-    experiment, _ = parse_experiment(FLAGS.config)
-    stack, params = load_stack_from_modules(module_dirs, use_ema=experiment.eval.use_ema)
-    _evaluate_workdir(_workdir("evaluate"), stack, params)
+    experiment, _ = parse_experiment(options.config)
+    stack, params = load_stack_from_modules(dict(options.module_checkpoints),
+                                            use_ema=experiment.eval.use_ema)
+    _evaluate_workdir(options, stack, params)
 
 
-def _datagen() -> None:
+def _datagen_command(options: Options) -> None:
     from dstacks_jax.datagen import run_datagen
     from dstacks_jax.monitoring.progress import Progress
 
-    with Progress(0, "datagen", enabled=FLAGS.progress) as bar:
-        path = run_datagen(FLAGS.config, progress=bar)
+    with Progress(0, "datagen", enabled=options.progress) as bar:
+        path = run_datagen(options.config, progress=bar)
     print(f"wrote {path}")
 
 
-RUNNERS = {"run": _run_all, "train": _train, "evaluate": _evaluate, "datagen": _datagen}
+# The commands, in usage order. A new command is one entry: a summary and a function of Options.
+COMMANDS: Mapping[str, Command] = types.MappingProxyType({
+    "run": Command("generate/find the data, train, evaluate on many seeds, write results",
+                   _run_command),
+    "train": Command("train the three modules of an experiment (resumes in --workdir)",
+                     _train_command),
+    "evaluate": Command("evaluate the latest checkpoint in --workdir", _evaluate_command),
+    "datagen": Command("generate an offline dataset (experiments/datagen/<name>.py)",
+                       _datagen_command),
+})
 
 
-def _run(argv: list[str], command: str) -> None:
+def _dispatch(argv: list[str], command: str) -> None:
     if len(argv) > 1:
         _fail(f"unexpected arguments {argv[1:]}\n{_usage()}")
-    if FLAGS.config is None:
+    if flags.FLAGS.config is None:
         _fail(f"--config is required\n{_usage()}")
-    if not FLAGS["verbosity"].present:  # orbax logs every save at INFO
+    if not flags.FLAGS["verbosity"].present:  # orbax logs every save at INFO
         logging.set_verbosity(logging.WARNING)
+    options = _read_options(flags.FLAGS)
     try:
-        RUNNERS[command]()
+        COMMANDS[command].run(options)
     except USER_ERRORS as e:
         _fail(str(e))
 
@@ -174,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
         print(_usage(), file=sys.stderr)
         sys.exit(USAGE_EXIT if len(argv) >= 2 and argv[1] not in ("-h", "--help") else 0)
     command = argv.pop(1)
-    app.run(lambda remaining: _run(remaining, command), argv=argv, flags_parser=_parse_flags)
+    app.run(lambda remaining: _dispatch(remaining, command), argv=argv, flags_parser=_parse_flags)
 
 
 if __name__ == "__main__":
