@@ -9,7 +9,7 @@ transformer}, reward and action in {diffusion, transformer, mlp}; no argument = 
 (diffusion, transformer, diffusion). budget scales train.steps (2e6 at 1.0) and the log /
 checkpoint / EMA-start steps.
 
-Each module has the paper's sizes for its role and kind (dstacks_jax/paper_configs.py): observation
+Each module has the paper's sizes for its role and kind (dstacks_jax/paper_recipes.py): observation
 diffusion U-Net 128 x (1, 4, 8) K = 200 guidance 2.2 temperature 0.5, observation GPT 512 x 4
 layers x 16 heads; reward / action diffusion U-Net 32, reward transformer 64 x 1 head x 3+3,
 action transformer 128 x 4 heads x 3+3; MLPs 2 x 512. POMDP: the last two velocity dims hidden
@@ -22,7 +22,7 @@ Data: hopper-medium (see experiments/locomotion.py; --config.data.path=FILE for 
 
 import ml_collections
 
-from dstacks_jax import paper_configs as common
+from dstacks_jax import paper_recipes
 
 
 OBSERVATION_KINDS = ("diffusion", "transformer")
@@ -35,9 +35,9 @@ def combinations() -> list[str]:
 
 
 def get_config(arg: str = "diffusion,transformer,diffusion") -> ml_collections.ConfigDict:
-    args = common.parse_arg(arg, ("observation", "reward", "action"), {"budget": 1.0})
-    observation = common.check_choice("observation", args["observation"], OBSERVATION_KINDS)
-    reward = common.check_choice("reward", args["reward"], REWARD_KINDS)
-    action = common.check_choice("action", args["action"], ACTION_KINDS)
-    return common.locomotion_config("hopper", "medium", pomdp=True, budget=args["budget"],
-                                    observation=observation, reward=reward, action=action)
+    args = paper_recipes.parse_arg(arg, ("observation", "reward", "action"), {"budget": 1.0})
+    observation = paper_recipes.check_choice("observation", args["observation"], OBSERVATION_KINDS)
+    reward = paper_recipes.check_choice("reward", args["reward"], REWARD_KINDS)
+    action = paper_recipes.check_choice("action", args["action"], ACTION_KINDS)
+    return paper_recipes.locomotion_config("hopper", "medium", pomdp=True, budget=args["budget"],
+                                           observation=observation, reward=reward, action=action)

@@ -27,7 +27,7 @@ import pathlib
 
 import ml_collections
 
-from dstacks_jax import paper_configs as common
+from dstacks_jax import paper_recipes
 
 ACTIONS = {"unscaled": "", "reflect_x": "reflect_x", "rotate30": "rotate30"}
 REWARDS = ("sparse", "dense")
@@ -40,11 +40,11 @@ def combinations() -> list[str]:
 
 
 def get_config(arg: str = "unscaled,sparse") -> ml_collections.ConfigDict:
-    args = common.parse_arg(arg, ("action", "reward"), {"budget": 1.0})
-    action = common.check_choice("action", args["action"], tuple(ACTIONS))
-    reward = common.check_choice("reward", args["reward"], REWARDS)
-    config = common.maze2d_config("umaze", multi_goal=False, budget=args["budget"],
-                                  reward=reward, action_transform=ACTIONS[action])
+    args = paper_recipes.parse_arg(arg, ("action", "reward"), {"budget": 1.0})
+    action = paper_recipes.check_choice("action", args["action"], tuple(ACTIONS))
+    reward = paper_recipes.check_choice("reward", args["reward"], REWARDS)
+    config = paper_recipes.maze2d_config("umaze", multi_goal=False, budget=args["budget"],
+                                         reward=reward, action_transform=ACTIONS[action])
     if reward == "dense":
         from dstacks_jax.datagen.registry import default_data_dir
 

@@ -16,7 +16,7 @@ Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=1.0]'.
 
 Stack: diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, guidance 1.8 / 2.2,
 temperature 0.1 / 0.5 for MDP / POMDP, horizon 100), transformer reward and action modules over
-50 past + 20 planned steps; target return per dataset (dstacks_jax/paper_configs.py).
+50 past + 20 planned steps; target return per dataset (dstacks_jax/paper_recipes.py).
 
 Data: data.name='<env>-<dataset>' is looked up in the data directory ($DSTACKS_DATA or
 ~/.dstacks/data, D4RL's file names accepted); locomotion datasets are not generated on demand
@@ -25,12 +25,12 @@ Data: data.name='<env>-<dataset>' is looked up in the data directory ($DSTACKS_D
 
 import ml_collections
 
-from dstacks_jax import paper_configs as common
+from dstacks_jax import paper_recipes
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
-    args = common.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": 1.0})
-    env, dataset = common.split_dataset_name(args["dataset"])
+    args = paper_recipes.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": 1.0})
+    env, dataset = paper_recipes.split_dataset_name(args["dataset"])
     pomdp = {"true": True, "1": True, "false": False, "0": False, "": False}.get(
         args["pomdp"].lower(), args["pomdp"])
-    return common.locomotion_config(env, dataset, pomdp=pomdp, budget=args["budget"])
+    return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp, budget=args["budget"])

@@ -19,10 +19,10 @@ generated on first use into $DSTACKS_DATA (default ~/.dstacks/data); a D4RL file
 
 import ml_collections
 
-from dstacks_jax import paper_configs as common
+from dstacks_jax import paper_recipes
 
 
 def get_config(arg: str = "umaze") -> ml_collections.ConfigDict:
-    args = common.parse_arg(arg, ("maze",), {"multi_goal": False, "budget": 1.0})
-    return common.maze2d_config(args["maze"], multi_goal=args["multi_goal"],
-                                budget=args["budget"])
+    args = paper_recipes.parse_arg(arg, ("maze",), {"multi_goal": False, "budget": 1.0})
+    return paper_recipes.maze2d_config(args["maze"], multi_goal=args["multi_goal"],
+                                       budget=args["budget"])

@@ -16,17 +16,18 @@ checkpoint / EMA-start steps. Everything else as in experiments/locomotion.py.
 
 import ml_collections
 
-from dstacks_jax import paper_configs as common
+from dstacks_jax import paper_recipes
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
-    args = common.parse_arg(arg, ("dataset",), {
+    args = paper_recipes.parse_arg(arg, ("dataset",), {
         "use_reward": False, "pomdp": False, "observation": "diffusion", "action": "transformer",
         "budget": 1.0})
-    env, dataset = common.split_dataset_name(args["dataset"])
-    observation = common.check_choice("observation", args["observation"],
-                                      ("diffusion", "transformer"))
-    action = common.check_choice("action", args["action"], ("diffusion", "transformer", "mlp"))
-    return common.locomotion_config(env, dataset, pomdp=args["pomdp"], budget=args["budget"],
-                                    observation=observation, action=action,
-                                    use_reward=args["use_reward"])
+    env, dataset = paper_recipes.split_dataset_name(args["dataset"])
+    observation = paper_recipes.check_choice("observation", args["observation"],
+                                             ("diffusion", "transformer"))
+    action = paper_recipes.check_choice("action", args["action"],
+                                        ("diffusion", "transformer", "mlp"))
+    return paper_recipes.locomotion_config(env, dataset, pomdp=args["pomdp"], budget=args["budget"],
+                                           observation=observation, action=action,
+                                           use_reward=args["use_reward"])
