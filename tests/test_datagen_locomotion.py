@@ -27,7 +27,7 @@ from dstacks_jax.datagen.compat import (
     install_jax_device_put_shims,
 )
 from dstacks_jax.datagen.locomotion import generate_locomotion
-from dstacks_jax.datagen.locomotion_config import (
+from dstacks_jax.datagen.locomotion_settings import (
     LOCOMOTION_KINDS,
     LocomotionGenConfig,
     locomotion_config_dict,

@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 from typing import Any, Callable
 
-from dstacks_jax.datagen.config import (
+from dstacks_jax.datagen.maze2d_settings import (
     MAZE2D_DEFAULT_STEPS,
     MAZE2D_ENV_NAMES,
     Maze2DGenConfig,

@@ -55,7 +55,7 @@ import numpy as np
 
 from dstacks_jax.datagen import policy_files as pf
 from dstacks_jax.datagen.compat import install_jax_device_put_shims
-from dstacks_jax.datagen.locomotion_config import LOCOMOTION_ENV_NAMES
+from dstacks_jax.datagen.locomotion_settings import LOCOMOTION_ENV_NAMES
 
 TRAINERS = ("sac",)
 Log = Callable[[str], None]

@@ -40,7 +40,7 @@ import numpy as np
 from dstacks_jax.data.episodes import Episodes
 from dstacks_jax.data.hdf5 import write_d4rl_hdf5_atomic
 from dstacks_jax.datagen import policy_files as pf
-from dstacks_jax.datagen.locomotion_config import (
+from dstacks_jax.datagen.locomotion_settings import (
     LOCOMOTION_DEFAULT_STEPS,
     LocomotionGenConfig,
     as_locomotion_config,

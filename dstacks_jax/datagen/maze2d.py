@@ -41,7 +41,7 @@ import numpy as np
 
 from dstacks_jax.data.episodes import Episodes
 from dstacks_jax.data.hdf5 import write_d4rl_hdf5
-from dstacks_jax.datagen.config import Maze2DGenConfig, as_maze2d_config
+from dstacks_jax.datagen.maze2d_settings import Maze2DGenConfig, as_maze2d_config
 from dstacks_jax.envs import make
 from dstacks_jax.envs.maze2d import MAZE_LAYOUTS, maze_reward, parse_layout
 

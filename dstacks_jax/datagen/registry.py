@@ -18,7 +18,8 @@ from typing import Callable
 
 from dstacks_jax.data.episodes import Episodes
 from dstacks_jax.data.hdf5 import load_episodes, write_d4rl_hdf5_atomic
-from dstacks_jax.datagen.config import MAZE2D_DEFAULT_STEPS, MAZE2D_ENV_NAMES, Maze2DGenConfig
+from dstacks_jax.datagen.maze2d_settings import (MAZE2D_DEFAULT_STEPS, MAZE2D_ENV_NAMES,
+                                                 Maze2DGenConfig)
 
 DATA_DIR_ENV = "DSTACKS_DATA"
 DEFAULT_DATA_DIR = os.path.join("~", ".dstacks", "data")

@@ -16,7 +16,7 @@ C, the same numbers on any machine) is the default. The policies come from
 
 import ml_collections
 
-from dstacks_jax.datagen.locomotion_config import LOCOMOTION_KINDS, locomotion_config_dict
+from dstacks_jax.datagen.locomotion_settings import LOCOMOTION_KINDS, locomotion_config_dict
 
 
 def get_config(kind: str = "medium") -> ml_collections.ConfigDict:

@@ -11,7 +11,7 @@ physics="cpu" (MuJoCo C, ~30-50k steps/s on a 2-core CPU) is the default; "mjx" 
 
 import ml_collections
 
-from dstacks_jax.datagen.config import maze2d_config_dict
+from dstacks_jax.datagen.maze2d_settings import maze2d_config_dict
 
 SMALL_STEPS = 80_000
 

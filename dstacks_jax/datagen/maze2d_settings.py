@@ -1,18 +1,18 @@
-"""Typed, frozen configs of the dataset generators (built from an experiment's ConfigDict)."""
+"""Typed, frozen settings of the Maze2D dataset generator, built from an experiment's ConfigDict."""
 
 from __future__ import annotations
 
 import dataclasses
 from typing import Any, Mapping
 
+from dstacks_jax.datagen.validation import (PHYSICS_CHOICES, check_choice, check_int,
+                                            generator_fields)
+
 MAZE2D_ENV_NAMES = ("maze2d-umaze", "maze2d-medium", "maze2d-large")
 # D4RL's dataset sizes (steps).
 MAZE2D_DEFAULT_STEPS = {"maze2d-umaze": 1_000_000, "maze2d-medium": 2_000_000,
                         "maze2d-large": 4_000_000}
-PHYSICS_CHOICES = ("cpu", "mjx")
 REWARD_CHOICES = ("sparse", "dense")
-# Keys an experiment ConfigDict may carry beside the generator's own fields.
-_NON_GENERATOR_KEYS = ("output", "generator")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,13 +58,13 @@ class Maze2DGenConfig:
     max_segment_steps: int = 0
 
     def __post_init__(self):
-        _check_choice("env_name", self.env_name, MAZE2D_ENV_NAMES)
-        _check_choice("physics", self.physics, PHYSICS_CHOICES)
-        _check_choice("reward_type", self.reward_type, REWARD_CHOICES)
+        check_choice("env_name", self.env_name, MAZE2D_ENV_NAMES)
+        check_choice("physics", self.physics, PHYSICS_CHOICES)
+        check_choice("reward_type", self.reward_type, REWARD_CHOICES)
         for name in ("num_steps", "num_envs", "chunk_steps"):
-            _check_int(name, getattr(self, name), minimum=1)
-        _check_int("seed", self.seed, minimum=0)
-        _check_int("max_segment_steps", self.max_segment_steps, minimum=0)
+            check_int(name, getattr(self, name), minimum=1)
+        check_int("seed", self.seed, minimum=0)
+        check_int("max_segment_steps", self.max_segment_steps, minimum=0)
         for name in ("action_noise", "waypoint_noise", "goal_noise"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name}: expected a value >= 0, got {getattr(self, name)}")
@@ -86,20 +86,6 @@ class Maze2DGenConfig:
         return cls(**generator_fields(cls, cfg, "Maze2D"))
 
 
-def generator_fields(cls: type, cfg: Any, label: str) -> dict[str, Any]:
-    """The fields of generator config dataclass `cls` in a ConfigDict or mapping: 'output' /
-    'generator' dropped, any other key `cls` lacks a ValueError naming it."""
-    values = dict(cfg.to_dict() if hasattr(cfg, "to_dict") else cfg)
-    for key in _NON_GENERATOR_KEYS:
-        values.pop(key, None)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"unknown {label} generator config field(s) {unknown}; "
-                         f"known: {sorted(known)}")
-    return values
-
-
 def as_maze2d_config(config: Maze2DGenConfig | Mapping | Any) -> Maze2DGenConfig:
     """Accepts a Maze2DGenConfig, a ConfigDict or a plain mapping."""
     if isinstance(config, Maze2DGenConfig):
@@ -113,19 +99,9 @@ def maze2d_config_dict(env_name: str, num_steps: int | None = None, **overrides:
     directory, `$DSTACKS_DATA/<name>[-<N>steps][-seed<S>].hdf5`)."""
     import ml_collections  # only experiment files need it
 
-    _check_choice("env_name", env_name, MAZE2D_ENV_NAMES)
+    check_choice("env_name", env_name, MAZE2D_ENV_NAMES)
     values = Maze2DGenConfig(env_name=env_name).to_dict()
     values["num_steps"] = MAZE2D_DEFAULT_STEPS[env_name] if num_steps is None else num_steps
     values.update(overrides)
     Maze2DGenConfig(**values)  # validate early
     return ml_collections.ConfigDict({"generator": "maze2d", "output": "", **values})
-
-
-def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {list(choices)}, got {value!r}")
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")

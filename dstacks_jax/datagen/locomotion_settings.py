@@ -1,4 +1,4 @@
-"""Typed, frozen config of the locomotion dataset generator (behaviour-policy rollouts)."""
+"""Typed, frozen settings of the locomotion dataset generator (behaviour-policy rollouts)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,11 @@ import dataclasses
 import os
 from typing import Any, Mapping
 
-from dstacks_jax.datagen.config import _check_choice, _check_int, generator_fields
+from dstacks_jax.datagen.validation import (PHYSICS_CHOICES, check_choice, check_int,
+                                            generator_fields)
 
 LOCOMOTION_ENV_NAMES = ("hopper", "walker2d", "halfcheetah")
 LOCOMOTION_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-PHYSICS_CHOICES = ("cpu", "mjx")
 # D4RL's sizes (steps); medium-replay is as large as what the learner collected until it
 # reached medium (recorded in behaviour.json), so it has no fixed default.
 LOCOMOTION_DEFAULT_STEPS = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000,
@@ -61,13 +61,13 @@ class LocomotionGenConfig:
     max_episode_steps: int = 1000
 
     def __post_init__(self):
-        _check_choice("env_name", self.env_name, LOCOMOTION_ENV_NAMES)
-        _check_choice("kind", self.kind, LOCOMOTION_KINDS)
-        _check_choice("physics", self.physics, PHYSICS_CHOICES)
-        _check_int("num_steps", self.num_steps, minimum=0)
-        _check_int("seed", self.seed, minimum=0)
+        check_choice("env_name", self.env_name, LOCOMOTION_ENV_NAMES)
+        check_choice("kind", self.kind, LOCOMOTION_KINDS)
+        check_choice("physics", self.physics, PHYSICS_CHOICES)
+        check_int("num_steps", self.num_steps, minimum=0)
+        check_int("seed", self.seed, minimum=0)
         for name in ("num_envs", "chunk_steps", "max_episode_steps"):
-            _check_int(name, getattr(self, name), minimum=1)
+            check_int(name, getattr(self, name), minimum=1)
         if not isinstance(self.deterministic, bool):
             raise ValueError(f"deterministic: expected a bool, got {self.deterministic!r}")
         if self.kind == "medium-expert" and self.num_steps % 2:
