@@ -46,7 +46,9 @@ def _config(method: str, dataset: str, path: str, steps: int = 4, **overrides):
     return config
 
 
-@pytest.mark.parametrize("method", ["bc", "dt", "iql", "cql"])
+# One compiled train step and one compiled rollout each; DT and CQL compile the longest.
+@pytest.mark.parametrize("method", ["bc", "iql", pytest.param("dt", marks=pytest.mark.slow),
+                                    pytest.param("cql", marks=pytest.mark.slow)])
 def test_method_trains_and_evaluates_on_maze2d(tmp_path, method):
     workdir = tmp_path / "work"
     out = run_baseline(_config(method, "maze2d-umaze", _dataset(tmp_path, 4, 2, 2)), str(workdir))
@@ -61,6 +63,7 @@ def test_method_trains_and_evaluates_on_maze2d(tmp_path, method):
         assert (workdir / name).exists(), name
 
 
+@pytest.mark.slow
 def test_pomdp_locomotion_run_occludes_the_data(tmp_path):
     config = _config("dt", "hopper-medium", _dataset(tmp_path, 11, 3))
     config.env.pomdp = "last2_velocity"
@@ -70,6 +73,7 @@ def test_pomdp_locomotion_run_occludes_the_data(tmp_path):
     assert out["eval"]["lengths"] == [4, 4] and out["eval"]["env"] == "hopper"
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly_and_a_changed_config_fails(tmp_path):
     path = _dataset(tmp_path, 4, 2, 2)
     whole, split = tmp_path / "whole", tmp_path / "split"
