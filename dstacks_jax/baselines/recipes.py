@@ -53,7 +53,8 @@ IQL = dict(hidden_sizes=(256, 256), learning_rate=3e-4, actor_cosine_decay=True,
 # Lagrange); the logsumexp over 10 uniform random actions plus 10 policy actions at s and 10 at
 # s', each importance-weighted by its sampling density; automatic entropy tuning to -act_dim;
 # tanh-squashed Gaussian actor, log std in [-20, 2] (SAC's bounds); no entropy term in the
-# Q backup (the authors' D4RL setting); deterministic tanh(mean) at evaluation.
+# Q backup (the authors' D4RL setting); no behaviour-cloning warm start of the actor
+# (policy_eval_start 0); deterministic tanh(mean) at evaluation.
 CQL = dict(hidden_sizes=(256, 256, 256), critic_learning_rate=3e-4, actor_learning_rate=1e-4,
            alpha_learning_rate=1e-4, batch_size=256, discount=0.99, tau=0.005,
            min_q_weight=5.0, num_sampled_actions=10, target_entropy_per_dim=-1.0,
