@@ -155,10 +155,51 @@ def _evaluate_workdir(options: Options, stack=None, params=None, step=None) -> N
           f"{os.path.join(workdir, 'eval.json')}")
 
 
+def _is_baseline(options: Options) -> bool:
+    """A baseline experiment file (experiments/baselines.py) names a `method`."""
+    from dstacks_jax.baselines.runner import is_baseline_config
+
+    return is_baseline_config(options.config)
+
+
+def _baseline(options: Options, *, train: bool, evaluate: bool) -> None:
+    """Trains (resuming) and / or evaluates one baseline method run in the work dir."""
+    from dstacks_jax.baselines.runner import evaluate_baseline_workdir, run_baseline
+
+    workdir = options.workdir
+    report = None
+    if train:
+        if options.overwrite and os.path.isdir(workdir):
+            shutil.rmtree(workdir)
+
+        def on_log(record: dict) -> None:
+            losses = " ".join(f"{'/'.join(k.split('/')[1:])}={v:.4f}" for k, v in record.items()
+                              if k.startswith("train/") and k.endswith("/loss"))
+            print(f"step {record['step']}: {losses} ({record['steps_per_second']:.1f} steps/s)",
+                  flush=True)
+
+        out = run_baseline(options.config, workdir, evaluate=evaluate,
+                           on_log=None if options.progress else on_log,
+                           show_progress=options.progress)
+        print(f"trained to step {out['step']}; checkpoints in "
+              f"{os.path.join(workdir, 'checkpoints')}")
+        report = out["eval"]
+    elif evaluate:
+        report = evaluate_baseline_workdir(options.config, workdir)
+    if report is not None:
+        print(f"{report['method']} on {report['dataset'] or report['env']}: normalised score "
+              f"{report['score_mean']:.1f} +- {report['score_stderr']:.1f} over "
+              f"{report['num_episodes']} episodes ({report['wall_time_s']:.0f} s, "
+              f"{report['backend']} physics); {os.path.join(workdir, 'eval.json')}")
+
+
 def _run_command(options: Options) -> None:
     from dstacks_jax.checkpoints import stack_params
     from dstacks_jax.experiment.spec import parse_experiment
 
+    if _is_baseline(options):
+        _baseline(options, train=True, evaluate=True)
+        return
     stack, state = _train(options)
     experiment, _ = parse_experiment(options.config)
     _evaluate_workdir(options, stack, stack_params(state, experiment.eval.use_ema),
@@ -166,6 +207,9 @@ def _run_command(options: Options) -> None:
 
 
 def _train_command(options: Options) -> None:
+    if _is_baseline(options):
+        _baseline(options, train=True, evaluate=False)
+        return
     _train(options)
 
 
@@ -173,6 +217,12 @@ def _evaluate_command(options: Options) -> None:
     from dstacks_jax.checkpoints import load_stack_from_modules
     from dstacks_jax.experiment.spec import parse_experiment
 
+    if _is_baseline(options):
+        if options.module_checkpoints:
+            raise ConfigError("--<role>_checkpoint flags combine stack modules; a baseline "
+                              "run evaluates its own checkpoint")
+        _baseline(options, train=False, evaluate=True)
+        return
     if not options.module_checkpoints:
         _evaluate_workdir(options)
         return
@@ -193,10 +243,10 @@ def _datagen_command(options: Options) -> None:
 
 # The commands, in usage order. A new command is one entry: a summary and a function of Options.
 COMMANDS: Mapping[str, Command] = types.MappingProxyType({
-    "run": Command("generate/find the data, train, evaluate on many seeds, write results",
-                   _run_command),
-    "train": Command("train the three modules of an experiment (resumes in --workdir)",
-                     _train_command),
+    "run": Command("generate/find the data, train, evaluate on many seeds, write results "
+                   "(a stack, or a baseline of experiments/baselines.py)", _run_command),
+    "train": Command("train the three modules of an experiment, or a baseline (resumes in "
+                     "--workdir)", _train_command),
     "evaluate": Command("evaluate the latest checkpoint in --workdir", _evaluate_command),
     "datagen": Command("generate an offline dataset (experiments/datagen/<name>.py)",
                        _datagen_command),

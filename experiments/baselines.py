@@ -19,55 +19,61 @@ Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>
 
 Hyper-parameters: dstacks_jax/baselines/recipes.py (each method's paper, with the choices made
 for our datasets). Data, env, evaluation seeds and episode count are the stack's
-(dstacks_jax/paper_configs.py), so a baseline and the stack are scored alike; observations are
+(dstacks_jax/paper_recipes.py), so a baseline and the stack are scored alike; observations are
 normalised by mean / std for DT, IQL and CQL (DT's recipe), by the stack's CDF normaliser for
 BC (its actions are regressed in the normalised [-1, 1] box).
 """
 
+import dataclasses
+
 import ml_collections
 
-from dstacks_jax import paper_configs as common
+from dstacks_jax import paper_recipes
 from dstacks_jax.baselines import get_method, recipes
-from dstacks_jax.configs import to_dict
+from dstacks_jax.configs import DataConfig, EnvConfig, to_dict
 
 MAZE2D_CPU_STEPS = 100_000  # the Maze2D dataset size of budget=cpu
-LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in common.LOCOMOTION_ENVS
-                            for d in common.LOCOMOTION_DATASETS)
-MAZE2D_DATASETS = tuple(f"maze2d-{m}" for m in common.MAZES)
+LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in paper_recipes.LOCOMOTION_ENVS
+                            for d in paper_recipes.LOCOMOTION_DATASETS)
+MAZE2D_DATASETS = tuple(f"maze2d-{m}" for m in paper_recipes.MAZES)
 
 
 def get_config(arg: str = "bc,maze2d-umaze") -> ml_collections.ConfigDict:
-    args = common.parse_arg(arg, ("method", "dataset"), {"pomdp": "false", "budget": "1.0"})
+    args = paper_recipes.parse_arg(arg, ("method", "dataset"),
+                                   {"pomdp": "false", "budget": "1.0"})
     method, dataset, budget = args["method"], args["dataset"], args["budget"].lower()
     spec = get_method(method)  # ConfigError "method 'dd' is not registered" when absent
     steps = recipes.train_steps(method, budget)
     if dataset in MAZE2D_DATASETS:
         data, env_name, pomdp = _maze_data(dataset, budget), dataset, ""
     elif dataset in LOCOMOTION_DATASETS:
-        env_name, _ = common.split_dataset_name(dataset)
-        data = common._data(dataset, returns_scale=common.RETURNS_SCALE[env_name],
-                            reward_scale=common.LOCOMOTION_REWARD_SCALE)
-        pomdp = common.pomdp_preset({"true": True, "1": True, "false": False, "0": False,
+        env_name, _ = paper_recipes.split_dataset_name(dataset)
+        data = _data(dataset, returns_scale=paper_recipes.RETURNS_SCALE[env_name],
+                     reward_scale=paper_recipes.LOCOMOTION_REWARD_SCALE)
+        pomdp = paper_recipes.pomdp_preset({"true": True, "1": True, "false": False, "0": False,
                                      "": False}.get(args["pomdp"].lower(), args["pomdp"]))
     else:
         raise ValueError(f"dataset: expected one of {list(LOCOMOTION_DATASETS + MAZE2D_DATASETS)}"
                          f", got {dataset!r}")
     data.normalizer = "cdf" if method == "bc" else "gaussian"
     values = recipes.method_config(method, env_name, budget)
-    if "decay_steps" in {f for f in spec.config_type.__dataclass_fields__}:
+    if "decay_steps" in {f.name for f in dataclasses.fields(spec.config_type)}:
         values["decay_steps"] = steps  # IQL's actor learning-rate cosine runs over the whole run
     per_call = values["steps_per_call"]
 
     config = ml_collections.ConfigDict()
     config.seed = 0
     config.method = method
-    config.method_config = ml_collections.ConfigDict(to_dict(spec.config_type(**values)))
+    # asdict, not to_dict: tuples stay tuples, so --config.method_config.hidden_sizes='(64, 64)'
+    # can override them.
+    config.method_config = ml_collections.ConfigDict(
+        dataclasses.asdict(spec.config_type(**values)))
     config.data = data
     config.train = ml_collections.ConfigDict(dict(
-        steps=steps, log_every=_multiple(min(common.LOG_EVERY, steps / 20), per_call),
-        checkpoint_every=_multiple(min(common.CHECKPOINT_EVERY, steps), per_call)))
-    config.env = common._env(env_name, pomdp=pomdp)
-    config.eval = common.paper_eval(0.0)
+        steps=steps, log_every=_multiple(min(paper_recipes.LOG_EVERY, steps / 20), per_call),
+        checkpoint_every=_multiple(min(paper_recipes.CHECKPOINT_EVERY, steps), per_call)))
+    config.env = ml_collections.ConfigDict(to_dict(EnvConfig(name=env_name, pomdp=pomdp)))
+    config.eval = paper_recipes.paper_eval(0.0)
     return config
 
 
@@ -76,10 +82,16 @@ def _maze_data(dataset: str, budget: str) -> ml_collections.ConfigDict:
     if budget == "cpu":
         num_steps = MAZE2D_CPU_STEPS
     else:
-        fraction = common.check_budget(float(budget))
-        num_steps = 0 if fraction == 1.0 else max(
-            common.MIN_MAZE2D_STEPS, int(round(common.MAZE2D_DATASET_STEPS[maze] * fraction)))
-    return common._data(dataset, returns_scale=1.0, reward_scale=1.0, num_steps=num_steps)
+        fraction = paper_recipes.check_budget(float(budget))
+        full = paper_recipes.MAZE2D_DATASET_STEPS[maze]
+        num_steps = 0 if fraction == 1.0 else max(paper_recipes.MIN_MAZE2D_STEPS,
+                                                  int(round(full * fraction)))
+    return _data(dataset, returns_scale=1.0, reward_scale=1.0, num_steps=num_steps)
+
+
+def _data(name: str, **fields) -> ml_collections.ConfigDict:
+    """The data section: the stack's (DataConfig defaults: gamma 0.99, no validation split)."""
+    return ml_collections.ConfigDict(to_dict(DataConfig(name=name, **fields)))
 
 
 def _multiple(value: float, unit: int) -> int:

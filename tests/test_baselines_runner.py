@@ -12,7 +12,7 @@ from dstacks_jax.baselines.runner import (CHECKPOINT_DIR, prepare_baseline,
                                           restore_method_checkpoint, run_baseline)
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.data.hdf5 import write_d4rl_hdf5
-from dstacks_jax.experiment import load_experiment_config
+from dstacks_jax.experiment.spec import load_experiment_config
 from dstacks_jax.testing import synthetic_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -85,10 +85,44 @@ def test_resume_continues_exactly_and_a_changed_config_fails(tmp_path):
     states = [restore_method_checkpoint(str(d / CHECKPOINT_DIR), run.method, key, run.resolved)
               for d in (whole, split)]
     assert states[0][0] == states[1][0] == 6
-    for a, b in zip(jax.tree_util.tree_leaves(states[0][1]), jax.tree_util.tree_leaves(states[1][1])):
+    leaves = [jax.tree_util.tree_leaves(state) for _, state in states]
+    for a, b in zip(*leaves):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    steps = [json.loads(line)["step"] for line in (split / "metrics.jsonl").read_text().splitlines()]
+    lines = (split / "metrics.jsonl").read_text().splitlines()
+    steps = [json.loads(line)["step"] for line in lines]
     assert steps == [2, 4, 6]
     with pytest.raises(ConfigError, match="different configuration.*method_config"):
         run_baseline(_config("iql", "maze2d-umaze", path, steps=8, expectile=0.8), str(split),
                      evaluate=False)
+
+
+def _dstacks(*args, cwd=ROOT):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_backend_optimization_level=0"}
+    return subprocess.run([sys.executable, "-m", "dstacks_jax.cli", *args], capture_output=True,
+                          text=True, env=env, timeout=900, cwd=cwd)
+
+
+@pytest.mark.slow  # four CLI processes
+def test_cli_runs_a_baseline_and_reports_unregistered_methods(tmp_path):
+    path = _dataset(tmp_path, 4, 2, 2)
+    workdir = tmp_path / "work"
+    flags = [f"--config={BASELINES}:bc,maze2d-umaze,budget=cpu", f"--workdir={workdir}",
+             f"--config.data.path={path}", "--config.train.steps=4", "--config.train.log_every=2",
+             "--config.train.checkpoint_every=2", "--config.method_config.steps_per_call=2",
+             "--config.method_config.hidden_sizes=(8,)", "--config.eval.num_episodes=2",
+             "--config.eval.max_steps=3", "--noprogress"]
+    result = _dstacks("run", *flags)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "step 4: policy/loss=" in result.stdout and "bc on maze2d-umaze" in result.stdout
+    assert json.loads((workdir / "eval.json").read_text())["lengths"] == [3, 3]
+    again = _dstacks("evaluate", *flags)  # the checkpoint, evaluated again: the same returns
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "normalised score" in again.stdout
+    changed = _dstacks("train", *flags, "--config.method_config.learning_rate=0.1")
+    assert changed.returncode == 2 and "different configuration" in changed.stderr
+    missing = _dstacks("run", f"--config={BASELINES}:dd,hopper-medium", f"--workdir={workdir}")
+    assert missing.returncode == 2, missing.stderr[-2000:]
+    assert "method 'dd' is not registered" in missing.stderr

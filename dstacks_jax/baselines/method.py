@@ -72,10 +72,15 @@ class OfflineMethod(NamedTuple):
 
 
 class MethodSpec(NamedTuple):
-    """name: the registry key (the experiment file's method name); config_type: a frozen
-    dataclass whose every field has a default (the experiment's `method` section sets them) and
-    which has an int field `steps_per_call` (optimiser steps per train_steps call; the runner
-    counts steps with it; train.steps etc. must be multiples of it); make_method(cfg, data) -> OfflineMethod (validates cfg, raising ConfigError naming a field)."""
+    """One registered method.
+
+    name: the registry key (the experiment's `method`).
+    config_type: a frozen dataclass whose every field has a default (the experiment's
+      `method_config` section sets them), with an int field `steps_per_call`: optimiser steps per
+      train_steps call; the runner counts steps with it, and train.steps / log_every /
+      checkpoint_every must be multiples of it.
+    make_method(cfg, data) -> OfflineMethod; validates cfg, raising ConfigError naming the field.
+    """
 
     name: str
     config_type: type

@@ -110,8 +110,8 @@ def goal_kind_for(env_name: str) -> str:
 def build_method_data(experiment: BaselineExperiment,
                       progress: Callable[[int, int], None] | None = None) -> MethodData:
     """The stack's data pipeline: load, adapt to the eval env, split, fit the normalisers."""
-    from dstacks_jax.experiment import (adapt_dataset_to_env, env_name_for,
-                                        load_experiment_episodes, make_experiment_env)
+    from dstacks_jax.experiment.datasets import adapt_dataset_to_env, load_experiment_episodes
+    from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
 
     stack_view = experiment.as_experiment()
     episodes = adapt_dataset_to_env(load_experiment_episodes(experiment.data, progress),
@@ -291,7 +291,7 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
     eval.json and scores.png (Maze2D: rollouts.png) into `workdir` if given."""
     from dstacks_jax.envs import plots
     from dstacks_jax.envs.evaluate import make_evaluate
-    from dstacks_jax.experiment import env_name_for, make_experiment_env
+    from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
 
     stack_view = experiment.as_experiment()
     env = make_experiment_env(stack_view)
