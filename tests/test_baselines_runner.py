@@ -126,3 +126,32 @@ def test_cli_runs_a_baseline_and_reports_unregistered_methods(tmp_path):
     missing = _dstacks("run", f"--config={BASELINES}:dd,hopper-medium", f"--workdir={workdir}")
     assert missing.returncode == 2, missing.stderr[-2000:]
     assert "method 'dd' is not registered" in missing.stderr
+
+
+def test_every_baseline_argument_parses_with_its_paper_recipe():
+    from dstacks_jax.baselines.runner import parse_baseline
+
+    datasets = [f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")
+                for d in ("medium", "medium-replay", "medium-expert")]
+    mazes = [f"maze2d-{m}" for m in ("umaze", "medium", "large")]
+    for method in ("bc", "dt", "iql", "cql"):
+        for arg in ([f"{method},{d}" for d in datasets + mazes]
+                    + [f"{method},{d},pomdp=true" for d in datasets]
+                    + [f"{method},hopper-medium,budget=0.01", f"{method},maze2d-large,budget=cpu"]):
+            experiment, spec, cfg = parse_baseline(load_experiment_config(f"{BASELINES}:{arg}"))
+            assert experiment.method == spec.name == method
+            assert experiment.train.steps % cfg.steps_per_call == 0
+    # Each paper's numbers reach the config (recipes.py).
+    iql = parse_baseline(load_experiment_config(f"{BASELINES}:iql,hopper-medium"))[2]
+    assert (iql.expectile, iql.temperature, iql.hidden_sizes) == (0.7, 3.0, (256, 256))
+    assert iql.decay_steps == 1_000_000
+    iql_maze = parse_baseline(load_experiment_config(f"{BASELINES}:iql,maze2d-umaze"))[2]
+    assert (iql_maze.expectile, iql_maze.goal_source) == (0.9, "hindsight")
+    cql = parse_baseline(load_experiment_config(f"{BASELINES}:cql,walker2d-medium"))[2]
+    assert (cql.min_q_weight, cql.num_sampled_actions, cql.hidden_sizes) == (5.0, 10,
+                                                                            (256, 256, 256))
+    dt = parse_baseline(load_experiment_config(f"{BASELINES}:dt,halfcheetah-medium,pomdp=true"))
+    assert dt[0].env.pomdp == "last2_velocity" and dt[2].context_length == 20
+    assert dt[0].train.steps == 100_000 and dt[0].data.normalizer == "gaussian"
+    with pytest.raises(ValueError, match="dataset"):
+        load_experiment_config(f"{BASELINES}:bc,hopper-expert")
