@@ -12,7 +12,7 @@ from dstacks_jax.baselines.runner import (CHECKPOINT_DIR, prepare_baseline,
                                           restore_method_checkpoint, run_baseline)
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.data.hdf5 import write_d4rl_hdf5
-from dstacks_jax.experiment import load_experiment_config
+from dstacks_jax.experiment.spec import load_experiment_config
 from dstacks_jax.testing import synthetic_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -46,7 +46,9 @@ def _config(method: str, dataset: str, path: str, steps: int = 4, **overrides):
     return config
 
 
-@pytest.mark.parametrize("method", ["bc", "dt", "iql", "cql"])
+# One compiled train step and one compiled rollout each; DT and CQL compile the longest.
+@pytest.mark.parametrize("method", ["bc", "iql", pytest.param("dt", marks=pytest.mark.slow),
+                                    pytest.param("cql", marks=pytest.mark.slow)])
 def test_method_trains_and_evaluates_on_maze2d(tmp_path, method):
     workdir = tmp_path / "work"
     out = run_baseline(_config(method, "maze2d-umaze", _dataset(tmp_path, 4, 2, 2)), str(workdir))
@@ -61,6 +63,7 @@ def test_method_trains_and_evaluates_on_maze2d(tmp_path, method):
         assert (workdir / name).exists(), name
 
 
+@pytest.mark.slow
 def test_pomdp_locomotion_run_occludes_the_data(tmp_path):
     config = _config("dt", "hopper-medium", _dataset(tmp_path, 11, 3))
     config.env.pomdp = "last2_velocity"
@@ -70,6 +73,7 @@ def test_pomdp_locomotion_run_occludes_the_data(tmp_path):
     assert out["eval"]["lengths"] == [4, 4] and out["eval"]["env"] == "hopper"
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly_and_a_changed_config_fails(tmp_path):
     path = _dataset(tmp_path, 4, 2, 2)
     whole, split = tmp_path / "whole", tmp_path / "split"
@@ -81,10 +85,73 @@ def test_resume_continues_exactly_and_a_changed_config_fails(tmp_path):
     states = [restore_method_checkpoint(str(d / CHECKPOINT_DIR), run.method, key, run.resolved)
               for d in (whole, split)]
     assert states[0][0] == states[1][0] == 6
-    for a, b in zip(jax.tree_util.tree_leaves(states[0][1]), jax.tree_util.tree_leaves(states[1][1])):
+    leaves = [jax.tree_util.tree_leaves(state) for _, state in states]
+    for a, b in zip(*leaves):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    steps = [json.loads(line)["step"] for line in (split / "metrics.jsonl").read_text().splitlines()]
+    lines = (split / "metrics.jsonl").read_text().splitlines()
+    steps = [json.loads(line)["step"] for line in lines]
     assert steps == [2, 4, 6]
     with pytest.raises(ConfigError, match="different configuration.*method_config"):
         run_baseline(_config("iql", "maze2d-umaze", path, steps=8, expectile=0.8), str(split),
                      evaluate=False)
+
+
+def _dstacks(*args, cwd=ROOT):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_backend_optimization_level=0"}
+    return subprocess.run([sys.executable, "-m", "dstacks_jax.cli", *args], capture_output=True,
+                          text=True, env=env, timeout=900, cwd=cwd)
+
+
+@pytest.mark.slow  # four CLI processes
+def test_cli_runs_a_baseline_and_reports_unregistered_methods(tmp_path):
+    path = _dataset(tmp_path, 4, 2, 2)
+    workdir = tmp_path / "work"
+    flags = [f"--config={BASELINES}:bc,maze2d-umaze,budget=cpu", f"--workdir={workdir}",
+             f"--config.data.path={path}", "--config.train.steps=4", "--config.train.log_every=2",
+             "--config.train.checkpoint_every=2", "--config.method_config.steps_per_call=2",
+             "--config.method_config.hidden_sizes=(8,)", "--config.eval.num_episodes=2",
+             "--config.eval.max_steps=3", "--noprogress"]
+    result = _dstacks("run", *flags)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "step 4: policy/loss=" in result.stdout and "bc on maze2d-umaze" in result.stdout
+    assert json.loads((workdir / "eval.json").read_text())["lengths"] == [3, 3]
+    again = _dstacks("evaluate", *flags)  # the checkpoint, evaluated again: the same returns
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "normalised score" in again.stdout
+    changed = _dstacks("train", *flags, "--config.method_config.learning_rate=0.1")
+    assert changed.returncode == 2 and "different configuration" in changed.stderr
+    missing = _dstacks("run", f"--config={BASELINES}:dd,hopper-medium", f"--workdir={workdir}")
+    assert missing.returncode == 2, missing.stderr[-2000:]
+    assert "method 'dd' is not registered" in missing.stderr
+
+
+def test_every_baseline_argument_parses_with_its_paper_recipe():
+    from dstacks_jax.baselines.runner import parse_baseline
+
+    datasets = [f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")
+                for d in ("medium", "medium-replay", "medium-expert")]
+    mazes = [f"maze2d-{m}" for m in ("umaze", "medium", "large")]
+    for method in ("bc", "dt", "iql", "cql"):
+        for arg in ([f"{method},{d}" for d in datasets + mazes]
+                    + [f"{method},{d},pomdp=true" for d in datasets]
+                    + [f"{method},hopper-medium,budget=0.01", f"{method},maze2d-large,budget=cpu"]):
+            experiment, spec, cfg = parse_baseline(load_experiment_config(f"{BASELINES}:{arg}"))
+            assert experiment.method == spec.name == method
+            assert experiment.train.steps % cfg.steps_per_call == 0
+    # Each paper's numbers reach the config (recipes.py).
+    iql = parse_baseline(load_experiment_config(f"{BASELINES}:iql,hopper-medium"))[2]
+    assert (iql.expectile, iql.temperature, iql.hidden_sizes) == (0.7, 3.0, (256, 256))
+    assert iql.decay_steps == 1_000_000
+    iql_maze = parse_baseline(load_experiment_config(f"{BASELINES}:iql,maze2d-umaze"))[2]
+    assert (iql_maze.expectile, iql_maze.goal_source) == (0.9, "hindsight")
+    cql = parse_baseline(load_experiment_config(f"{BASELINES}:cql,walker2d-medium"))[2]
+    assert (cql.min_q_weight, cql.num_sampled_actions, cql.hidden_sizes) == (5.0, 10,
+                                                                            (256, 256, 256))
+    dt = parse_baseline(load_experiment_config(f"{BASELINES}:dt,halfcheetah-medium,pomdp=true"))
+    assert dt[0].env.pomdp == "last2_velocity" and dt[2].context_length == 20
+    assert dt[0].train.steps == 100_000 and dt[0].data.normalizer == "gaussian"
+    with pytest.raises(ValueError, match="dataset"):
+        load_experiment_config(f"{BASELINES}:bc,hopper-expert")
