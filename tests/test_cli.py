@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -69,7 +70,8 @@ def test_run_writes_every_output_and_resumes(tmp_path):
     assert (workdir / "learning_curves.png").exists()
     assert read_scalars(str(workdir / "tensorboard"))["eval/score_mean"] == [
         (4, pytest.approx(report["score_mean"], rel=1e-6))]
-    assert "train 100% 4/4" in result.stderr  # progress on by default (plain lines: not a TTY)
+    # progress on by default (plain lines: not a TTY)
+    assert re.search(r"train: 100%.* 4/4", result.stderr) and "\r" not in result.stderr
     # A second run with more steps resumes from step 4 instead of starting over.
     again = _dstacks("train", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
                      "--config.train.steps=6", "--noprogress", data_dir=tmp_path / "data")
@@ -77,7 +79,7 @@ def test_run_writes_every_output_and_resumes(tmp_path):
     steps = _logged_steps(workdir)
     assert steps == [2, 4, 6]
     _assert_tensorboard_has_train_losses(workdir, [2, 4, 6])  # a new file, no step twice
-    assert "train " not in again.stderr and "step 6:" in again.stdout
+    assert "train:" not in again.stderr and "step 6:" in again.stdout
     # A stack assembled from module checkpoints (here all three from the same run) evaluates.
     checkpoints = workdir / "checkpoints"
     combined = _dstacks("evaluate", f"--config={QUICKSTART}", f"--workdir={tmp_path / 'mix'}",

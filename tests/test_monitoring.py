@@ -1,53 +1,20 @@
-"""Monitoring: TensorBoard event files (CRC32C, framing, protobuf, resume purge), progress bars,
-learning-curve plots, the evaluation progress callback, and fit's TensorBoard output."""
+"""Monitoring: TensorBoard event files (round trip, one file per writer, resume purge, corrupt
+files), progress bars, learning-curve plots, the evaluation progress callback, and fit's
+TensorBoard output."""
 
 from __future__ import annotations
 
 import io
 import json
 import os
-import struct
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dstacks_jax.monitoring import (EventFileError, Progress, SummaryWriter, crc32c,
-                                    masked_crc32c, plot_learning_curves, read_events,
-                                    read_scalars)
-from dstacks_jax.monitoring.tensorboard import encode_event, encode_record, event_files
-
-
-# ---------------------------------------------------------------------------------------------
-# CRC32C and framing
-
-def test_crc32c_known_check_values():
-    assert crc32c(b"123456789") == 0xE3069283  # the standard check value
-    assert crc32c(b"") == 0
-    # RFC 3720 (iSCSI) B.4 test vectors
-    assert crc32c(bytes(32)) == 0x8A9136AA
-    assert crc32c(b"\xff" * 32) == 0x62A8AB43
-    assert crc32c(bytes(range(32))) == 0x46DD794E
-
-
-def test_crc32c_matches_google_crc32c_on_random_bytes():
-    google_crc32c = pytest.importorskip("google_crc32c")
-    rng = np.random.default_rng(0)
-    for size in (1, 7, 100, 1000):
-        data = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
-        assert crc32c(data) == google_crc32c.value(data)
-
-
-def test_record_framing_and_mask():
-    data = b"hello"
-    record = encode_record(data)
-    assert len(record) == 8 + 4 + len(data) + 4
-    assert struct.unpack("<Q", record[:8])[0] == len(data)
-    crc = crc32c(data)
-    rotated = ((crc >> 15) | (crc << 17)) & 0xFFFFFFFF
-    assert struct.unpack("<I", record[-4:])[0] == (rotated + 0xA282EAD8) & 0xFFFFFFFF
-    assert struct.unpack("<I", record[8:12])[0] == masked_crc32c(record[:8])
+from dstacks_jax.monitoring import (EventFileError, Progress, SummaryWriter, event_files,
+                                    plot_learning_curves, read_events, read_scalars)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -66,8 +33,8 @@ def test_round_trip_of_many_scalars_and_file_naming(tmp_path):
                 expected.setdefault(tag, []).append((step, value))
         writer.scalar("big_step", 1.25, 2 ** 40)
     (path,) = event_files(logdir)
-    name = os.path.basename(path)
-    assert name.startswith("events.out.tfevents.") and name.endswith(f".{os.getpid()}.0")
+    assert path == writer.path
+    assert os.path.basename(path).startswith("events.out.tfevents.")
     got = read_scalars(logdir)
     assert set(got) == set(expected) | {"big_step"}
     assert got["big_step"] == [(2 ** 40, 1.25)]
@@ -79,6 +46,10 @@ def test_round_trip_of_many_scalars_and_file_naming(tmp_path):
     events = read_events(path)
     assert events[0]["file_version"] == "brain.Event:2"
     assert all(e["wall_time"] > 1e9 for e in events)
+    with pytest.raises(ValueError, match="closed"):
+        writer.scalar("late", 1.0, 1)
+    with SummaryWriter(logdir) as other, pytest.raises(ValueError, match="non-empty"):
+        other.scalars({"": 1.0}, 1)
 
 
 def test_each_writer_makes_a_new_file_and_start_step_purges_orphans(tmp_path):
@@ -86,11 +57,13 @@ def test_each_writer_makes_a_new_file_and_start_step_purges_orphans(tmp_path):
     with SummaryWriter(logdir) as first:  # a run that logged 10 and 20, checkpointed only 10
         first.scalar("loss", 1.0, 10)
         first.scalar("loss", 2.0, 20)
-    with SummaryWriter(logdir, start_step=11) as resumed:
+    with SummaryWriter(logdir, start_step=11) as resumed:  # same second, same host
         resumed.scalar("loss", 3.0, 20)
         resumed.scalar("loss", 4.0, 30)
     assert len(event_files(logdir)) == 2
     assert read_scalars(logdir) == {"loss": [(10, 1.0), (20, 3.0), (30, 4.0)]}
+    starts = [e for e in read_events(resumed.path) if e["session_start"]]
+    assert [e["step"] for e in starts] == [11]
 
 
 def test_corrupt_or_truncated_files_name_the_file(tmp_path):
@@ -111,35 +84,6 @@ def test_corrupt_or_truncated_files_name_the_file(tmp_path):
         f.write(good[:-3])
     with pytest.raises(EventFileError, match=f"{os.path.basename(path)}.*truncated record"):
         read_scalars(str(tmp_path))
-
-
-def test_events_parse_with_an_independent_protobuf_implementation(tmp_path):
-    """tensorboardX (not a dependency) ships the Event proto: parse our records with it."""
-    event_pb2 = pytest.importorskip("tensorboardX.proto.event_pb2")
-    with SummaryWriter(str(tmp_path), start_step=7) as writer:
-        writer.scalars({"a/loss": 0.125, "b": -3.0}, 9)
-    (path,) = event_files(str(tmp_path))
-    from dstacks_jax.monitoring.tensorboard import read_records
-
-    events = []
-    for data in read_records(path):
-        event = event_pb2.Event()
-        event.ParseFromString(data)
-        events.append(event)
-    assert events[0].file_version == "brain.Event:2"
-    assert events[1].step == 7 and events[1].session_log.status == event_pb2.SessionLog.START
-    assert events[2].step == 9
-    assert {v.tag: v.simple_value for v in events[2].summary.value} == {"a/loss": 0.125,
-                                                                        "b": -3.0}
-    # ... and the other way round: our decoder reads what protobuf itself serialises.
-    from dstacks_jax.monitoring.tensorboard import decode_event
-
-    theirs = event_pb2.Event(wall_time=12.5, step=-4)
-    theirs.summary.value.add(tag="x", simple_value=2.5)
-    assert decode_event(theirs.SerializeToString()) == {
-        "wall_time": 12.5, "step": -4, "file_version": None, "scalars": {"x": 2.5},
-        "session_start": False}
-    assert encode_event(12.5, -4, scalars={"x": 2.5}) == theirs.SerializeToString()
 
 
 def test_tensorboard_reads_our_file(tmp_path):
@@ -168,33 +112,39 @@ def test_progress_redraws_in_place_on_a_tty():
         bar.update(n, loss=0.123456)
     bar.close()
     text = stream.getvalue()
-    assert text.count("\r") == 11 and text.count("\n") == 1 and text.endswith("\n")
+    assert text.count("\r") >= 10 and text.count("\n") == 1 and text.endswith("\n")
     last = text.rstrip("\n").split("\r")[-1]
     assert "train" in last and "100%" in last and "100/100" in last and "loss=0.1235" in last
-    assert "#" * 24 in last
 
 
-def test_progress_rate_limits_tty_redraws():
+def test_progress_rate_limits_tty_redraws_and_close_shows_the_end():
     stream = _Tty()
     bar = Progress(1000, "x", stream=stream, min_interval_s=60.0)
     for n in range(1, 1000):
         bar.update(n)
-    assert stream.getvalue().count("\r") == 1  # the first draw only
-    bar.update(1000)  # completion always draws
-    assert stream.getvalue().count("\r") == 2
+    assert stream.getvalue().count("\r") <= 2  # the first draws only
+    bar.update(1000)
+    bar.close()
+    assert "1000/1000" in stream.getvalue().split("\r")[-1]
 
 
-def test_progress_prints_plain_lines_every_tenth_when_not_a_tty():
+def test_progress_prints_plain_lines_when_not_a_tty():
     stream = io.StringIO()
-    bar = Progress(1000, "evaluate", stream=stream, min_interval_s=0.0)
+    bar = Progress(1000, "evaluate", stream=stream, log_interval_s=0.0)
+    for n in range(100, 1001, 100):
+        bar.update(n)
+    bar.close()
+    text = stream.getvalue()
+    assert "\r" not in text
+    lines = text.splitlines()
+    assert all(line.startswith("evaluate:") for line in lines)
+    assert any("100/1000" in line for line in lines) and "1000/1000" in lines[-1]
+    quiet = io.StringIO()  # the default: a line at most every 30 s, and the last one
+    bar = Progress(1000, "evaluate", stream=quiet)
     for n in range(1, 1001):
         bar.update(n)
     bar.close()
-    lines = stream.getvalue().splitlines()
-    assert "\r" not in stream.getvalue()
-    assert len(lines) == 10
-    assert lines[0].startswith("evaluate  10% 100/1,000") and "1,000/1,000" in lines[-1]
-    assert "|" not in lines[0]  # no bar drawing in log files
+    assert len(quiet.getvalue().splitlines()) <= 3 and "1000/1000" in quiet.getvalue()
 
 
 def test_progress_disabled_unupdated_callback_form_and_backwards_updates():
@@ -211,7 +161,13 @@ def test_progress_disabled_unupdated_callback_form_and_backwards_updates():
     bar(200, 600)  # an out-of-order callback does not move the count back
     bar.close()
     assert bar.n == 300 and bar.total == 600
-    assert stream.getvalue().splitlines()[-1].startswith("datagen  50% 300/600")
+    assert "300/600" in stream.getvalue().splitlines()[-1]
+    bar.update(600)  # after close: ignored
+    assert bar.n == 300
+    resumed = io.StringIO()
+    with Progress(10, "train", stream=resumed, initial=4) as bar:
+        bar.update(6)
+    assert "6/10" in resumed.getvalue().splitlines()[-1]
     with pytest.raises(ValueError, match="total"):
         Progress(-1)
 

@@ -1,5 +1,5 @@
-"""What a run shows while and after it trains: TensorBoard event files (written and read without
-TensorFlow), host-side progress bars, learning-curve plots.
+"""What a run shows while and after it trains: TensorBoard event files (tensorboardX), progress
+bars on stderr (tqdm), learning-curve plots.
 
     from dstacks_jax.monitoring import Progress, SummaryWriter, plot_learning_curves, read_scalars
     with SummaryWriter("workdir/tensorboard") as tb:
@@ -8,8 +8,8 @@ TensorFlow), host-side progress bars, learning-curve plots.
 """
 
 from dstacks_jax.monitoring.progress import Progress
-from dstacks_jax.monitoring.tensorboard import (EventFileError, SummaryWriter, crc32c,
-                                                masked_crc32c, read_events, read_scalars)
+from dstacks_jax.monitoring.tensorboard import (EventFileError, SummaryWriter, event_files,
+                                                read_events, read_scalars)
 
 
 def __getattr__(name: str):
@@ -22,6 +22,6 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["EventFileError", "LEARNING_CURVES_FILE", "Progress", "SummaryWriter", "crc32c",
-           "loss_curves", "masked_crc32c", "plot_learning_curves", "read_events", "read_scalars",
+__all__ = ["EventFileError", "LEARNING_CURVES_FILE", "Progress", "SummaryWriter", "event_files",
+           "loss_curves", "plot_learning_curves", "read_events", "read_scalars",
            "save_learning_curves"]
