@@ -6,9 +6,9 @@ call that compiles; reports the median of repeats and writes JSON.
 
 CPU, small:
   python benchmarks/bench_envs.py --num-envs 1,16,64 --steps 50 --out results/bench/bench_envs_cpu.json
-GPU (device tool):
+GPU:
   python benchmarks/bench_envs.py --backends mjx --num-envs 1,16,256,1024,4096 --steps 100 \
-      --out $OUT/bench_envs_gpu.json
+      --out results/bench/bench_envs_gpu.json
 """
 
 from __future__ import annotations

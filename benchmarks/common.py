@@ -44,7 +44,7 @@ from dstacks_jax.nets import TemporalUnet
 # Presets and the flags shared by every script (defined once: the scripts share absl's registry)
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's hopper settings (REFERENCE.md) and the sizes of issue 6.
+    # The paper's hopper settings (docs/hyperparameters.md), batch sizes up to 1,024.
     "paper": dict(
         obs_dim=11, act_dim=3, goal_dim=1, unet_dim=128, unet_mults="1,4,8", unet_kernel=5,
         horizon=100, diffusion_steps=200, guidance=True, guidance_weight=1.8, temperature=0.1,
@@ -75,8 +75,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 flags.DEFINE_enum("preset", "tiny", sorted(PRESETS), "Size preset; every size flag overrides it.")
 flags.DEFINE_string("out", None, "Path of the JSON record to write (required).")
 flags.DEFINE_string("trace_dir", "", "Record a jax.profiler Perfetto trace of one more run here "
-                    "(profile_plan: the plan; train: a fused step per batch size, under batchB/); "
-                    "benchmarks/trace_summary.py reads it.")
+                    "(train: a fused step per batch size, under batchB/); open it in "
+                    "Perfetto or TensorBoard's profiler.")
 flags.DEFINE_string("device_lock", "", "Path of a lock file: several benchmark processes on one "
                     "device prepare (dataset, initial state) at the same time, and each holds the "
                     "lock from its ceilings to its end, so no two ever time at once.")

@@ -20,8 +20,8 @@ compilations and traces after the warm-up are counted and must be 0.
 
 CPU, seconds:
   python -m benchmarks.evaluate --preset=tiny --out=results/bench/evaluate_cpu_tiny.json
-GPU (device tool), paper sizes:
-  python -m benchmarks.evaluate --preset=paper --eval_samplers=ddpm:100,warm20 --out=$OUT/evaluate.json
+GPU, paper sizes:
+  python -m benchmarks.evaluate --preset=paper --eval_samplers=ddpm:100,warm20 --out=results/bench/evaluate.json
 """
 
 from __future__ import annotations

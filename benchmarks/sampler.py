@@ -9,8 +9,8 @@ Each row has its floor (see benchmarks/common.py) and measured / floor.
 
 CPU, seconds:
   python -m benchmarks.sampler --preset=tiny --out=results/bench/sampler_cpu_tiny.json
-GPU (device tool), paper sizes:
-  python -m benchmarks.sampler --preset=paper --out=$OUT/sampler_h100.json
+GPU, paper sizes:
+  python -m benchmarks.sampler --preset=paper --out=results/bench/sampler_h100.json
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ max(FLOPs of one step / matmul rate, 2 x train-state bytes / bandwidth).
 
 CPU, seconds:
   python -m benchmarks.train --preset=tiny --out=results/bench/train_cpu_tiny.json
-GPU (device tool), paper sizes:
-  python -m benchmarks.train --preset=paper --out=$OUT/train_h100.json
+GPU, paper sizes:
+  python -m benchmarks.train --preset=paper --out=results/bench/train_h100.json
 """
 
 from __future__ import annotations
