@@ -79,9 +79,9 @@ def init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) -> 
 
     Jitted (eager flax initialisation dispatches op by op and is slow). When the default device
     is an accelerator it is compiled for and run on the host CPU, then copied over: the
-    paper-size init is ~2,200 small random-number fusions, which XLA:CPU compiled in 15 s on a
-    2-core machine and the GPU backend in ~65 s on an H100 (results/bench/SUMMARY.md, eighth
-    session). Either way the values are the same threefry streams.
+    paper-size init is thousands of small random-number fusions, which the CPU backend compiles
+    several times faster than the GPU backend (docs/performance.md). Either way the values are
+    the same threefry streams.
     """
     init = jax.jit(lambda k: _init_train_state(stack, cfg, k))
     host = _host_cpu()
@@ -161,12 +161,9 @@ def make_module_update(module: Module, cfg: OptimizerConfig) -> Callable:
             state.params, window, key)
         flat_grads, unravel = ravel_pytree(grads)
         # Materialised once, then read by both the finiteness check and Adam. Without the
-        # barrier XLA fused the concatenation of the gradient leaves into the check's reduction
-        # as well: on an H100 the U-Net's 60M gradients were concatenated twice and reduced from
-        # 51 separate buffers, 1.07 ms per step for work of ~0.3 ms (results/bench/SUMMARY.md,
-        # ninth session). With it the check is one 84 us reduction, but XLA still builds the
-        # vector in two nested concatenations and runs Adam in two passes over the moments
-        # (tenth session); the barrier's own share of that step's gain is not yet measured.
+        # barrier XLA fuses the concatenation of the gradient leaves into the check's reduction
+        # too, concatenating the U-Net's gradients twice and reducing them from dozens of
+        # separate buffers (docs/performance.md).
         flat_grads = jax.lax.optimization_barrier(flat_grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(jnp.vdot(flat_grads, flat_grads))
         flat_updates, opt_state = optimizer.update(flat_grads, state.opt_state)

@@ -233,7 +233,8 @@ def test_experiment_configs_and_run_datagen(tmp_path):
 def test_mjx_physics_matches_the_c_engine():
     # One short MJX rollout (its compile is the slow part on this CPU): 4 streams x 60 steps,
     # same seed and hence the same action noise as MuJoCo C. With geom margin 0 both engines
-    # agree closely (MEASURED.md); the feedback controller keeps them together.
+    # agree closely (positions within ~1e-2 over 300 random steps; MJX's sphere-box collision
+    # ignores the margin); the feedback controller keeps them together.
     small = {**BASE.to_dict(), "num_steps": 240, "num_envs": 4, "chunk_steps": 60}
     cpu = generate_maze2d(Maze2DGenConfig(**small))
     mjx = generate_maze2d(Maze2DGenConfig(**{**small, "physics": "mjx"}))

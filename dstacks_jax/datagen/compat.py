@@ -2,7 +2,7 @@
 
 brax 0.14.2's SAC / PPO trainers (and `brax.training.pmap.bcast_local_devices`) call
 `jax.device_put_replicated` and `jax.device_put_sharded`, which jax 0.10 removed from its public
-namespace (MEASURED.md: both trainers crash on jax 0.10.2 here and 0.11.2 on the GPU machine).
+namespace: without this shim both trainers crash on jax 0.10 and 0.11.
 `install_jax_device_put_shims()` installs our own implementations of the two names on the `jax`
 module, and only where they are missing, so a jax that still has them is left untouched.
 

@@ -1,8 +1,10 @@
 """Hopper, Walker2d, HalfCheetah with gymnasium MuJoCo v5 semantics, in MJX or MuJoCo C.
 
-Models are gymnasium's own XML files (read from the installed gymnasium package), which
-MEASURED.md found to track gymnasium's CPU envs closely in MJX; brax's own envs use other
-physics and do not match D4RL's reference returns.
+Models are gymnasium's own XML files (read from the installed gymnasium package). Stepped in
+MJX from the same state with the same actions they track gymnasium's CPU envs closely (hopper
+observations within ~1e-4, equal returns; tests/test_envs_locomotion.py checks parity); brax's
+own envs use other physics (Euler integration, fewer solver iterations, only the feet collide)
+and do not match D4RL's reference returns.
 
 v5 semantics, for each env (`LocomotionSpec` holds the numbers):
   obs = [qpos[1:], qvel] (x position excluded; hopper / walker2d clip qvel to [-10, 10]);

@@ -76,8 +76,8 @@ class MjxPhysics:
     def init(self, qpos: jax.Array, qvel: jax.Array) -> mjx.Data:
         """qpos: [nq], qvel: [nv] -> mjx.Data after mj_forward.
 
-        The data is built inside the (possibly vmapped) call, which MEASURED.md found
-        ~100x faster on XLA:CPU than broadcasting one closed-over Data.
+        The data is built inside the (possibly vmapped) call: on XLA:CPU that is about 100x
+        faster than broadcasting one closed-over Data through vmap.
         """
         with _mjx_numerics():
             data = mjx.make_data(self.model)

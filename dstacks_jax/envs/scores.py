@@ -7,7 +7,7 @@ import re
 import jax.numpy as jnp
 import numpy as np
 
-# (random, expert) reference returns of D4RL (REFERENCE.md).
+# (random, expert) reference returns of D4RL (docs/hyperparameters.md).
 REFERENCE_RETURNS: dict[str, tuple[float, float]] = {
     "hopper": (-20.272305, 3234.3),
     "halfcheetah": (-280.178953, 12135.0),

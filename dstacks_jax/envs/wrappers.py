@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import State, Wrapper
 
-# The paper's occlusion variants (REFERENCE.md): the main POMDP tables drop the last
+# The paper's occlusion variants (docs/hyperparameters.md): the main POMDP tables drop the last
 # two velocity dims; its appendix also drops the first / middle two velocity dims or
 # the first two position dims.
 POMDP_PRESETS = ("last2_velocity", "first2_velocity", "middle2_velocity", "first2_position")

@@ -1,15 +1,12 @@
 """Multi-head dot-product attention with the query / key / value projections as one GEMM,
-a drop-in for the flax `nn.MultiHeadDotProductAttention` the transformers used before.
+a drop-in for flax's `nn.MultiHeadDotProductAttention`.
 
-Why: flax projects q, k and v with three separate dense layers. In the fused train step
-(paper size) the two small encoder-decoder transformers run 18 attention layers; on an H200 their
-attention took 1.9 ms of the 12.9 ms step in ~600 kernel launches: three projection GEMMs per
-layer and direction, with their bias-gradient reductions, beside the mask, softmax and dropout
-(results/bench/SUMMARY.md, seventh session). Here self-attention multiplies
-by the three kernels side by side ([B*L, d] x [d, 3d]) and cross-attention by the key and value
-kernels side by side; the backward pass then has one input-gradient GEMM and one weight-gradient
-GEMM per projection group instead of three. The bias gradients reduce over the sequence first
-(nets/bias.py).
+Why: flax projects q, k and v with three separate dense layers, so every attention layer runs
+three projection GEMMs forward and six backward, each with its own bias-gradient reduction.
+Here self-attention multiplies by the three kernels side by side ([B*L, d] x [d, 3d]) and
+cross-attention by the key and value kernels side by side: the backward pass has one
+input-gradient GEMM and one weight-gradient GEMM per projection group. The bias gradients reduce
+over the sequence first (nets/bias.py). Measurements: docs/performance.md.
 
 Parameters, initialisation (same names, shapes, initialisers and PRNG streams) and the dropout
 mask (one [Lq, Lk] mask shared over batch and heads, from the same 'dropout' stream) are flax's,

@@ -1,13 +1,12 @@
 """Bias addition with a backward pass that reduces over the sequence axis first, and the dense
 layer built on it (a drop-in for `flax.linen.Dense`).
 
-Why: in the fused train step on an H100 (paper size, batch 32) the largest attention kernels were
-the projections' bias gradients: XLA reduces each [B, L, ...] gradient over all B x L = 2,272 rows
-in one kernel that keeps only 64 or 3 x 64 columns, which runs on a few thread blocks (10-30 us
-for ~0.5 MB; results/bench/SUMMARY.md, ninth session). LayerNorm's scale and bias gradients had
-the same shape and the same fix (nets/layer_norm.py): sum over L first, [B, ...] partial sums
-with enough blocks to fill the card, then over B, with an optimisation barrier between the two
-so that XLA does not merge them back into one reduction.
+Why: the bias gradient of a [B, L, F] activation is a sum over all B x L rows down to F columns.
+XLA emits that as one reduction kernel which, with F of 64-192, runs on a few thread blocks and
+is slow on a GPU. Here the sum runs over L first ([B, F] partial sums, enough blocks to fill the
+device) and then over B, with an optimisation barrier between the two so that XLA does not merge
+them back into one reduction. LayerNorm (nets/layer_norm.py), GroupNorm (nets/group_norm.py) and
+the convolutions (nets/conv.py) use the same two-stage sum. Measurements: docs/performance.md.
 """
 
 from __future__ import annotations

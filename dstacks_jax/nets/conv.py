@@ -1,28 +1,23 @@
-"""1-D convolutions as one matrix multiply each (im2col), a drop-in for the U-Net's convolutions.
+"""1-D convolutions as matrix multiplies, a drop-in for the U-Net's convolutions.
 
-Why: XLA lowers `lax.conv_general_dilated` to cuDNN on GPU and to Eigen on CPU. On an H200
-the paper-size sampler (DDPM-200 with guidance, float32 / TF32) took 884 ms per plan at batch 15
-with cuDNN convolutions and 213.5 ms as im2col GEMMs; at batch 1, 266 ms vs 96 ms
-(results/bench/sampler_*_h200.json, 2026-12-13). A stack of shifted copies followed by one `dot`
-is a plain GEMM, which runs on the TF32 tensor cores. On XLA:CPU the GEMM form measured slower
-(U-Net dim 16 train step 1.9 s vs 0.8 s under load). So "auto" means "matmul" on GPU and "xla"
-elsewhere (TPU: not measured; lax convolutions are its native form); with bf16 compute, "shift"
-on GPU (below).
+`conv_impl` chooses how a convolution runs:
 
-"shift" computes a stride-1 convolution the other way round: one GEMM of the unpadded input with
-all K taps' weights side by side ([B*L, C] x [C, K*F]), then a shifted sum of the K output
-slices. The input is never copied K times, so XLA can fuse the producer of the input (GroupNorm,
-Mish, the step projection) into the GEMM, and the shifted sum into what reads the output; on an
-H100 the im2col copies and the normalisations are separate kernels, about 5 per conv block at
-batch 1 (results/bench/SUMMARY.md, sixth session). Strided convolutions stay im2col. On an H100
-(DDPM-200 plan, same call) it was 5% faster than "matmul" at batch 15 and 14% slower at batch 1
-(sampler_conv_{matmul,shift}_h100.json), so in float32 "auto" stays "matmul". With bf16 compute
-it is faster at both: 143.1 vs 177.0 ms at batch 15, 91.5 vs 104.0 ms at batch 1 (H100, same
-call, sampler_flags_{shift,reference}_bfloat16_h100.json), so there "auto" means "shift".
+- "xla": `lax.conv_general_dilated` (cuDNN on GPU, Eigen on CPU);
+- "matmul" (im2col): K shifted copies of the input side by side, then one GEMM
+  ([B*L, K*C] x [K*C, F]);
+- "shift": one GEMM of the unpadded input with all K taps' weights side by side
+  ([B*L, C] x [C, K*F]), then a shifted sum of the K output slices. The input is never copied K
+  times, so XLA can fuse the input's producer (GroupNorm, Mish, the step projection) into the GEMM
+  and the shifted sum into the output's consumer. Strided convolutions stay im2col;
+- "auto": on GPU "matmul" in float32 and "shift" with 16-bit compute, "xla" elsewhere.
+
+Why: on GPU a convolution written as a GEMM runs on the tensor cores at the matmul rate, where
+XLA's cuDNN convolutions at these small shapes were several times slower; on CPU the lax
+convolution is the faster one. Measurements: docs/performance.md.
 
 Parameters are those of `flax.linen.Conv` / `ConvTranspose` (same names, shapes, initialisers),
 so checkpoints move between `conv_impl="xla"`, `"matmul"` and `"shift"` unchanged. Their
-biases are added by nets/bias.py (a faster bias gradient on GPU).
+biases are added by nets/bias.py (a two-stage bias gradient).
 """
 
 from __future__ import annotations

@@ -1,10 +1,9 @@
 """GroupNorm with a hand-written backward pass, a drop-in for `flax.linen.GroupNorm` in the U-Net.
 
-Why: in the fused train step on an H100 (paper size, batch 32) XLA fused each U-Net GroupNorm's
-backward with its scale / bias gradients, reductions over all B x H = 3,200 rows that keep only
-128-1,024 columns; those kernels ran 20-90 us each, ~1 ms of the step (results/bench/SUMMARY.md,
-ninth session). As in nets/layer_norm.py, the scale / bias gradients here sum over H first and
-then over the batch (nets/bias.py: sum_to_trailing).
+Why: XLA fuses the backward pass with the scale / bias gradients, reductions over all B x H rows
+that keep only 128-1,024 columns and run on few thread blocks on a GPU. Here those gradients sum
+over H first and then over the batch (nets/bias.py: sum_to_trailing), as in nets/layer_norm.py.
+Measurements: docs/performance.md.
 
 Same parameters as flax's ("scale" ones, "bias" zeros, shapes [C]), epsilon 1e-6, statistics over
 every axis but the batch within each of `num_groups` channel groups, flax's fast variance

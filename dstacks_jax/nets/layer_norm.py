@@ -1,14 +1,11 @@
 """LayerNorm over the last axis with a hand-written backward pass, a drop-in for flax's.
 
-Why: in the fused train step on an H100 (paper size, batch 32) XLA fused each transformer
-LayerNorm's backward into one kernel that also reduces the scale and bias gradients over all
-B x L rows. A reduction that keeps only 64-128 columns runs on a handful of thread blocks: those
-kernels took 60-175 us each, 2.26 ms of the step's 12.8 ms of kernel time, for ~1 MB tensors.
-Here the backward reduces over the sequence axis first (B x C partial sums, enough blocks to fill
-the card) and then over the batch; the optimisation barrier between the two keeps XLA from
-merging them back into one reduction. The LayerNorm kernels then took 0.53 ms per step (on an
-H200: the same-card comparison did not fit the device time; results/bench/SUMMARY.md, seventh
-session).
+Why: XLA fuses the LayerNorm backward into one kernel that also reduces the scale and bias
+gradients over all B x L rows; a reduction that keeps only 64-128 columns runs on a handful of
+thread blocks on a GPU. Here the backward reduces over the sequence axis first (B x C partial
+sums, enough blocks to fill the device) and then over the batch; the optimisation barrier
+between the two keeps XLA from merging them back into one reduction. Measurements:
+docs/performance.md.
 
 Same parameters as `flax.linen.LayerNorm` (names "scale" and "bias", shapes [C], ones / zeros,
 epsilon 1e-6), so checkpoints are unchanged. Statistics and the affine map run in float32; the

@@ -1,7 +1,7 @@
 """Temporal U-Net: the 1-D convolutional noise-prediction network of the diffusion models.
 
-Layout follows the Decision Stacks / Decision Diffuser release settings (REFERENCE.md, "The authors'
-release"), with one deliberate change: every resolution level keeps its skip connection (the release
+Layout follows the Decision Stacks / Decision Diffuser release settings (docs/hyperparameters.md), with
+one deliberate change: every resolution level keeps its skip connection (the release
 drops the full-resolution one), so this is a textbook U-Net.
 
 Resolution bookkeeping for len(dim_mults) = n levels and horizon H:
