@@ -11,7 +11,7 @@ Output: config.output, or when empty $DSTACKS_DATA/halfcheetah-<kind>.hdf5 (with
 num_steps is set), where `load_dataset("halfcheetah-<kind>")` finds it. physics="cpu" (MuJoCo
 C, the same numbers on any machine) is the default. The policies come from
 `python -m dstacks_jax.datagen.behaviour --env halfcheetah --out results/behaviour/halfcheetah`
-(the committed ones: 2-core CPU, 30 min, 0.31M env steps).
+(the committed ones: one H200 GPU, 400 s, 1.51M env steps).
 """
 
 import ml_collections
