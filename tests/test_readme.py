@@ -1,9 +1,12 @@
 """The README's commands are the ones CI runs, and its embedding example works."""
 
+import importlib.util
+import json
 import os
 import re
 
 import jax
+import pytest
 
 from dstacks_jax.loop import fit
 from dstacks_jax.stack import DecisionStack
@@ -17,17 +20,78 @@ def _readme() -> str:
         return f.read()
 
 
+def _tables_module():
+    spec = importlib.util.spec_from_file_location(
+        "readme_tables", os.path.join(ROOT, "tools", "readme_tables.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _blocks(language: str) -> list[str]:
     return re.findall(rf"```{language}\n(.*?)```", _readme(), re.S)
 
 
-def test_ci_runs_the_readme_install_and_test_commands():
-    install, test = _blocks("bash")[0].splitlines()[0], _blocks("bash")[1].strip()
+def _marked_command(name: str) -> str:
+    """The one-line bash block right after `<!-- command:NAME -->` in the README."""
+    match = re.search(rf"<!-- command:{name} -->\n```bash\n(.*?)```", _readme(), re.S)
+    assert match, f"README.md has no <!-- command:{name} --> block"
+    lines = match.group(1).strip().splitlines()
+    assert len(lines) == 1, f"the {name} command must be one line, got {lines}"
+    return lines[0]
+
+
+def test_ci_runs_the_readme_install_and_test_commands_then_the_slow_tests():
+    install, test = _marked_command("install"), _marked_command("test")
+    assert install.startswith("pip install") and "-e" in install
+    assert test.startswith("python -m pytest") and '-m "not slow"' in test
     with open(os.path.join(ROOT, ".ci", "run")) as f:
-        ci = f.read()
-    assert install == 'pip install -e ".[dev]"'
-    assert install in ci
-    assert test in ci
+        ci = [line.strip() for line in f if not line.lstrip().startswith("#")]
+    assert install in ci and test in ci
+    slow = test.replace('-m "not slow"', "-m slow")
+    (slow_line,) = [line for line in ci if slow in line]
+    assert ci.index(test) < ci.index(slow_line), "the slow pass runs after the README's tests"
+    assert slow in _readme()  # the README says how to run them
+
+
+def test_readme_tables_match_their_json():
+    """Every marked results table is what tools/readme_tables.py makes from the committed JSON
+    (fix: python tools/readme_tables.py)."""
+    tables = _tables_module()
+    for name in tables.DOCUMENTS:
+        path = os.path.join(ROOT, name)
+        with open(path) as f:
+            text = f.read()
+        assert re.search(r"<!-- table:", text), f"{name} has no generated table"
+        assert tables.update(text) == text, f"{name}: run python tools/readme_tables.py"
+
+
+def test_table_generator_reads_both_quickstart_schemas_and_names_bad_files(tmp_path):
+    tables = _tables_module()
+    rows = [{"seed": 0, "stack": {"mean": 100.0, "stderr": 10.0}, "bc": 60.0},
+            {"seed": 1, "stack": {"mean": 80.0, "stderr": 8.0}, "bc": {"mean": 70.0}}]
+    simple = {"seeds": rows, "command": "dstacks run --config experiments/quickstart.py",
+              "machine": "2-core CPU", "versions": {"jax": "0.0"}}
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "quickstart_cpu.json").write_text(json.dumps(simple))
+    table = tables.quickstart(str(tmp_path))
+    assert "| 0 | 100.0 +- 10.0 | 60.0 |" in table and "| mean of 2 | 90.0 | 65.0 |" in table
+    assert "random" not in table.splitlines()[0] and "jax 0.0" in table
+    nested = {"training_seeds": {"seed3": {"stack": {"mean": 1.0, "stderr": 0.5},
+                                           "bc": {"score_mean": 2.0, "score_stderr": 0.25},
+                                           "random": {"score_mean": 0.0}}}}
+    (tmp_path / "results" / "quickstart_cpu.json").write_text(json.dumps(nested))
+    assert "| 3 | 1.0 +- 0.5 | 2.0 +- 0.2 | 0.0 |" in tables.quickstart(str(tmp_path))
+    (tmp_path / "results" / "quickstart_cpu.json").write_text(json.dumps({"seeds": [{"seed": 0}]}))
+    with pytest.raises(tables.TableError, match="quickstart_cpu.json.*'stack'"):
+        tables.quickstart(str(tmp_path))
+    with pytest.raises(tables.TableError, match="no table named 'nope'"):
+        tables.update("<!-- table:nope -->\nx\n<!-- /table:nope -->\n", str(tmp_path))
+    stale = "<!-- table:quickstart -->\nold\n<!-- /table:quickstart -->\n"
+    path = tmp_path / "doc.md"
+    path.write_text(stale)
+    assert tables.main(["--check", str(path)]) == 1 and path.read_text() == stale
+    assert tables.main([str(path)]) == 0 and path.read_text() == tables.update(stale)
 
 
 def test_readme_embedding_example_runs(tmp_path):

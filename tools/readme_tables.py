@@ -117,6 +117,10 @@ def quickstart(root: str) -> str:
     command = data.get("command") or (data.get("official_run") or {}).get("command")
     if command:
         notes.append(f"command: `{command}`")
+    wall = data.get("total_wall_time_s", (data.get("official_run") or {}).get("total_wall_time_s"))
+    if isinstance(wall, (int, float)):
+        notes.append(f"wall time of one run from an empty data directory: "
+                     f"{int(wall) // 60} min {int(wall) % 60} s")
     machine = data.get("machine")
     if isinstance(machine, dict):
         machine = ", ".join(f"{k} {v}" for k, v in machine.items())
