@@ -284,7 +284,7 @@ print("MULTI DEVICE TRAIN OK")
 
 
 def test_train_benchmark_on_several_devices(tmp_path):
-    """The issue-7 rows (data- and module-parallel over 4 simulated CPU devices) are measured."""
+    """The multi-device rows (data- and module-parallel over 4 simulated CPU devices) are measured."""
     import os
 
     from dstacks_jax.testing import run_python_script

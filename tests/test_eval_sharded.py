@@ -1,5 +1,5 @@
 """Evaluation sharded over several devices (simulated CPU devices in a subprocess) equals one
-device; padding of a non-divisible episode count; argument errors (issues 3 and 7)."""
+device; padding of a non-divisible episode count; argument errors."""
 
 import textwrap
 

@@ -16,7 +16,7 @@ Physics backend ("auto" picks by platform, `choose_backend`):
     measured faster on the H200 machine too (`HOST_PHYSICS_MAX_SEEDS`: hopper up to 256
     seeds, e.g. the paper's 15 episodes; maze2d up to 16).
 
-Several devices (`devices=`; issues 3 and 7). `devices=None` (the default) is the single-device
+Several devices (`devices=`). `devices=None` (the default) is the single-device
 path above. `devices="all"` (every device of `jax.devices()`) or a sequence of devices shards the
 episodes along their axis over a 1-D mesh (axis "episodes"): the per-episode reset, policy-init
 and per-step keys are drawn exactly as the single-device run draws them, placed with a

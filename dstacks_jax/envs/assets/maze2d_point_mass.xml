@@ -5,7 +5,7 @@
   frictionless contacts (condim 1) with 1 x 1 x 0.4 wall boxes.
   Differences from D4RL, on purpose:
     * geom margin 0 (D4RL: 0.002), because MJX's sphere-box collision ignores margins
-      and MuJoCo C and MJX then disagree (shared/docs/MEASURED.md);
+      and MuJoCo C and MJX then disagree (positions drift apart by up to ~0.2 in 300 steps);
     * the particle body sits at the origin, so qpos is the world position; the walls
       are shifted by D4RL's body offset instead (wall of grid cell (i, j) centred at
       (i - 0.2, j - 0.2)), which keeps qpos in D4RL's coordinates;
