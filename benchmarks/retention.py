@@ -8,7 +8,7 @@ whatever the checkpoint holds (e.g. the quickstart's x0-prediction U-Net trained
 
   dstacks run --config experiments/quickstart.py --workdir /tmp/qs
   python -m benchmarks.retention --run_workdir=/tmp/qs --run_config=experiments/quickstart.py \\
-      --retention_samplers=ddpm,warm4,warm2,ddim5,ddim2 --out=results/bench/retention_quickstart_cpu.json
+      --retention_samplers=ddpm,warm4,warm2,ddim5,ddim2 --out=/tmp/retention.json
 """
 
 from __future__ import annotations
