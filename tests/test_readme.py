@@ -149,3 +149,31 @@ def test_every_documented_command_has_a_valid_config():
             parse_experiment(config)
         else:
             assert config.generator in ("maze2d", "locomotion"), command
+
+
+def test_every_documented_python_module_and_script_exists():
+    """`python -m MODULE` lines name importable modules, `python FILE` / `bash FILE` lines files of
+    this repository (README.md, benchmarks/README.md, experiments/README.md, docs/)."""
+    import importlib.util
+    import sys
+
+    names = ["README.md", "benchmarks/README.md", "experiments/README.md"]
+    names += [os.path.join("docs", n) for n in sorted(os.listdir(os.path.join(ROOT, "docs")))]
+    modules, files = set(), set()
+    for name in names:
+        with open(os.path.join(ROOT, name)) as f:
+            text = f.read()
+        for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+            for line in block.replace("\\\n", " ").splitlines():
+                line = line.split("#")[0]
+                modules.update(re.findall(r"python -m ([\w.]+)", line))
+                files.update(re.findall(r"(?:python|bash) ((?:[\w.-]+/)+[\w.-]+\.(?:py|sh))", line))
+    assert {"dstacks_jax.baselines.compare", "benchmarks.sampler"} <= modules
+    sys.path.insert(0, ROOT)
+    try:
+        for module in sorted(modules - {"pytest"}):
+            assert importlib.util.find_spec(module) is not None, f"no module {module}"
+    finally:
+        sys.path.remove(ROOT)
+    for path in sorted(files):
+        assert os.path.isfile(os.path.join(ROOT, path)), f"no file {path}"
