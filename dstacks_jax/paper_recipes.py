@@ -3,7 +3,7 @@
 Every paper experiment file in experiments/ (locomotion.py, maze2d.py, arch_grid.py,
 reward_ablation.py, compositional.py) is a thin `get_config(arg)` over the functions here, so the
 hyper-parameters live in one place. Sources: the authors' release settings, which produced the
-paper's tables (facts gathered in the project's reference notes), and the paper's appendix
+paper's tables, and the paper's appendix
 "Hyperparameters and training details". Where neither states a value, the choice is ours and marked "(ours)" below.
 
 The `budget` knob (a float > 0, default 1.0 = the paper's length) shortens a run: it scales
@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import ml_collections
 
 # ---------------------------------------------------------------------------------------------
-# The paper's numbers (REFERENCE.md).
+# The paper's numbers (sources per value: docs/hyperparameters.md).
 
 LOCOMOTION_ENVS = ("hopper", "walker2d", "halfcheetah")
 LOCOMOTION_DATASETS = ("medium", "medium-replay", "medium-expert")
@@ -152,7 +152,7 @@ def diffusion(*, use_guidance: bool, guidance_weight: float = 1.0, temperature: 
                 loss_discount=1.0)
 
 
-# Transformer sizes per role (REFERENCE.md): the observation GPT, the reward and action
+# Transformer sizes per role (docs/hyperparameters.md): the observation GPT, the reward and action
 # encoder-decoders. num_decoder_layers is unused by the GPT.
 TRANSFORMER = {
     "observation": dict(hidden=512, num_heads=16, num_layers=4, num_decoder_layers=3,
