@@ -31,6 +31,7 @@ def _positive_finite(value, where):
     assert isinstance(value, (int, float)) and math.isfinite(value) and value > 0, (where, value)
 
 
+@pytest.mark.slow
 def test_evaluate_main_records_evaluations_and_sweep(tmp_path, parse_flags):
     out = tmp_path / "evaluate.json"
     parse_flags(["--preset=tiny", "--diffusion_steps=4", f"--out={out}",

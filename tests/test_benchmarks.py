@@ -64,6 +64,7 @@ def test_benchmark_main_needs_out(parse_flags, script):
         script.main([])
 
 
+@pytest.mark.slow
 def test_sampler_main_records_every_combination(tmp_path, parse_flags):
     out = tmp_path / "sampler.json"
     parse_flags(SMALL + [f"--out={out}", "--batch_sizes=2", "--samplers=ddim2,warm2",
@@ -93,6 +94,7 @@ def test_sampler_main_records_every_combination(tmp_path, parse_flags):
     _positive_finite(record["unet_batch1"]["flops"], "unet flops")
 
 
+@pytest.mark.slow
 def test_train_main_records_fused_and_sequential(tmp_path, parse_flags):
     out = tmp_path / "train.json"
     parse_flags(SMALL + [f"--out={out}", "--train_batch_sizes=4", "--num_episodes=4",
@@ -165,6 +167,7 @@ def test_bad_options_have_clear_errors(parse_flags):
         common.write_json("/tmp/never_written.json", "x", {}, {"bad": float("nan")})
 
 
+@pytest.mark.slow
 def test_retention_rows_compare_samplers_on_the_same_seeds():
     from benchmarks import retention
     from dstacks_jax.envs import make
@@ -217,6 +220,7 @@ def test_cost_analysis_counts_the_jaxpr_where_xla_reports_nothing():
     assert costs["flops"] == 2 * 8 * 16 * 4
 
 
+@pytest.mark.slow
 def test_bench_envs_writes_every_row_as_it_goes(tmp_path, monkeypatch):
     from benchmarks import bench_envs
 
@@ -283,6 +287,7 @@ print("MULTI DEVICE TRAIN OK")
 '''
 
 
+@pytest.mark.slow
 def test_train_benchmark_on_several_devices(tmp_path):
     """The multi-device rows (data- and module-parallel over 4 simulated CPU devices) are measured."""
     import os
@@ -294,6 +299,7 @@ def test_train_benchmark_on_several_devices(tmp_path):
     run_python_script(script, "MULTI DEVICE TRAIN OK")
 
 
+@pytest.mark.slow
 def test_train_main_without_the_sequential_baseline(tmp_path, parse_flags):
     out = tmp_path / "train.json"
     parse_flags(SMALL + [f"--out={out}", "--train_batch_sizes=4", "--num_episodes=4",

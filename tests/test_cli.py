@@ -53,6 +53,7 @@ def _assert_tensorboard_has_train_losses(workdir, steps: list[int]) -> None:
                                    rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_run_writes_every_output_and_resumes(tmp_path):
     workdir = tmp_path / "work"
     result = _dstacks("run", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,

@@ -158,6 +158,7 @@ def policy_dir(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_training_writes_policy_directory(policy_dir):
     from brax.training.acme import running_statistics
     from brax.training.agents.sac import networks as sac_networks
@@ -232,6 +233,7 @@ def _policy_dir_with_late_medium(source_dir, out_dir):
     return params
 
 
+@pytest.mark.slow
 def test_reselect_applies_the_current_rule_without_retraining(policy_dir, tmp_path):
     from dstacks_jax.datagen.behaviour import MEDIUM_RULE
 
@@ -285,6 +287,7 @@ def _cfg(policy_dir, kind, **kw):
     return LocomotionGenConfig(**base)
 
 
+@pytest.mark.slow
 def test_rollouts_seeded_and_d4rl_flags(policy_dir):
     a = generate_locomotion(_cfg(policy_dir, "medium", num_steps=240))
     b = generate_locomotion(_cfg(policy_dir, "medium", num_steps=240))
@@ -331,6 +334,7 @@ def test_rollouts_seeded_and_d4rl_flags(policy_dir):
         [s["num_steps"] for s in info["replay"]["segments"]]
 
 
+@pytest.mark.slow
 def test_cli_dispatch_hdf5_layout_and_registry(policy_dir, tmp_path, monkeypatch):
     monkeypatch.setenv("DSTACKS_DATA", str(tmp_path))
     with pytest.raises(DatasetNotFoundError,

@@ -230,6 +230,7 @@ def test_experiment_configs_and_run_datagen(tmp_path):
     assert written.num_steps == 1_600 and written.metadata["env_name"] == "maze2d-umaze"
 
 
+@pytest.mark.slow
 def test_mjx_physics_matches_the_c_engine():
     # One short MJX rollout (its compile is the slow part on this CPU): 4 streams x 60 steps,
     # same seed and hence the same action noise as MuJoCo C. With geom margin 0 both engines

@@ -31,6 +31,7 @@ def _goal_seeker() -> Policy:
     return Policy(init, act)
 
 
+@pytest.mark.slow
 def test_mjx_and_cpu_paths_agree_on_a_scripted_policy():
     env = make("maze2d-umaze", multi_goal=True)
     key = jax.random.PRNGKey(7)
@@ -91,7 +92,7 @@ def test_policy_state_and_keys_are_threaded_per_episode():
     assert not np.allclose(res.trajectories.observations, other.trajectories.observations)
 
 
-@pytest.mark.parametrize("backend", ["cpu", "mjx"])
+@pytest.mark.parametrize("backend", ["cpu", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_precompiled_evaluation_equals_the_jitted_one(backend):
     env = make("maze2d-umaze")
     fn = make_evaluate(_goal_seeker(), env, 2, max_steps=6, backend=backend)

@@ -66,6 +66,7 @@ def test_cpu_physics_matches_gymnasium_exactly(name):
     _check(name, "cpu", obs_atol=1e-4, reward_atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["hopper", "walker2d", "halfcheetah"])
 def test_mjx_physics_tracks_gymnasium(name):
     # MJX runs in float32 and the dynamics are chaotic: with seed 1 the gaps over 120

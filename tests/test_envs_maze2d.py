@@ -51,7 +51,7 @@ def _push(env, start, force, steps, physics_step, reset_to):
     return np.stack(xs)
 
 
-@pytest.mark.parametrize("physics", ["cpu", "mjx"])
+@pytest.mark.parametrize("physics", ["cpu", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_walls_block_the_ball(physics):
     env = make("maze2d-umaze", physics=physics)
     step, reset_to = jax.jit(env.step), jax.jit(env.reset_to)

@@ -82,6 +82,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_evaluation_equals_one_device():
     run_python_script(SCRIPT, "SHARDED EVAL OK")
 

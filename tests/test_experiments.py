@@ -207,6 +207,7 @@ def compiled_steps() -> dict:
     return {}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,arg", ONE_STEP_CASES, ids=lambda v: str(v))
 def test_one_training_step_at_tiny_sizes(name, arg, key, compiled_steps):
     experiment, stack_fields = parse_experiment(shrink(get_config(name, arg)))

@@ -2,6 +2,8 @@
 
 import textwrap
 
+import pytest
+
 from dstacks_jax.testing import run_python_script
 
 SCRIPT = textwrap.dedent("""
@@ -43,5 +45,6 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_data_and_module_parallel_training_equal_one_device():
     run_python_script(SCRIPT, "MULTIDEVICE OK")

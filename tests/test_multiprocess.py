@@ -56,6 +56,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_train_like_one_device(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
