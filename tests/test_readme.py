@@ -177,3 +177,13 @@ def test_every_documented_python_module_and_script_exists():
         sys.path.remove(ROOT)
     for path in sorted(files):
         assert os.path.isfile(os.path.join(ROOT, path)), f"no file {path}"
+
+
+def test_the_slow_pass_has_tests():
+    """CI's second pass (`-m slow`) fails on an empty selection (pytest exits 5): keep it filled."""
+    marked = 0
+    for name in os.listdir(os.path.join(ROOT, "tests")):
+        if name.startswith("test_") and name.endswith(".py"):
+            with open(os.path.join(ROOT, "tests", name)) as f:
+                marked += f.read().count("pytest.mark.slow")
+    assert marked >= 5
