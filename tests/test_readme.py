@@ -109,10 +109,12 @@ def test_readme_embedding_example_runs(tmp_path):
 
 
 def _documented_dstacks_commands() -> list[str]:
-    """Every `dstacks ...` line of the READMEs' bash blocks (continuations joined, comments and
-    optional `[...]` parts dropped; loop bodies with shell variables skipped)."""
+    """Every `dstacks ...` line of the READMEs' and docs' bash blocks (continuations joined,
+    comments and optional `[...]` parts dropped; loop bodies with shell variables skipped)."""
     commands = []
-    for name in ("README.md", "experiments/README.md"):
+    names = ["README.md", "experiments/README.md", "benchmarks/README.md"]
+    names += [os.path.join("docs", n) for n in sorted(os.listdir(os.path.join(ROOT, "docs")))]
+    for name in names:
         with open(os.path.join(ROOT, name)) as f:
             blocks = re.findall(r"```bash\n(.*?)```", f.read(), re.S)
         for block in blocks:
