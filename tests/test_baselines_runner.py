@@ -13,6 +13,7 @@ from dstacks_jax.baselines.runner import (CHECKPOINT_DIR, prepare_baseline,
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.data.hdf5 import write_d4rl_hdf5
 from dstacks_jax.experiment.spec import load_experiment_config
+from dstacks_jax.monitoring import read_scalars
 from dstacks_jax.testing import synthetic_episodes
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -61,6 +62,9 @@ def test_method_trains_and_evaluates_on_maze2d(tmp_path, method):
     assert any(k.startswith("train/") and k.endswith("/loss") for k in records[0])
     for name in ("config.json", "learning_curves.png", "scores.png", "rollouts.png"):
         assert (workdir / name).exists(), name
+    scalars = read_scalars(str(workdir / "tensorboard"))
+    assert [s for s, _ in scalars[next(k for k in records[0] if k.endswith("/loss"))]] == [2, 4]
+    assert scalars["eval/score_mean"] == [(4, pytest.approx(report["score_mean"], rel=1e-6))]
 
 
 @pytest.mark.slow

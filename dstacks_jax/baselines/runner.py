@@ -25,7 +25,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -318,6 +318,8 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, EVAL_FILE), "w") as f:
         json.dump(report, f, indent=2)
+    if step is not None:
+        _log_evaluation(workdir, report)
     label = f"{experiment.method} {experiment.data.name or name}"
     fig = plots.plot_score_bars({label: (report["score_mean"], report["score_stderr"])},
                                 title=f"{label}: {ecfg.num_episodes} episodes")
@@ -333,17 +335,29 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
     return report
 
 
+def _log_evaluation(workdir: str, report: dict) -> None:
+    """eval/score_mean, eval/score_stderr, eval/return_mean at the training step, in a new
+    event file beside the training ones (no SessionLog START: it must hide nothing)."""
+    from dstacks_jax.monitoring.tensorboard import SummaryWriter
+
+    with SummaryWriter(os.path.join(workdir, TENSORBOARD_DIR)) as writer:
+        writer.scalars({f"eval/{k}": report[k]
+                        for k in ("score_mean", "score_stderr", "return_mean")}, report["step"])
+
+
 # ---------------------------------------------------------------------------------------------
 # Entry points
 
 
-class BaselineRun:
+class BaselineRun(NamedTuple):
     """What `prepare_baseline` builds: everything the train and evaluate steps need."""
 
-    def __init__(self, experiment: BaselineExperiment, spec: MethodSpec, method_cfg: Any,
-                 data: MethodData, method: OfflineMethod, resolved: dict):
-        self.experiment, self.spec, self.method_cfg = experiment, spec, method_cfg
-        self.data, self.method, self.resolved = data, method, resolved
+    experiment: BaselineExperiment
+    spec: MethodSpec
+    method_cfg: Any
+    data: MethodData
+    method: OfflineMethod
+    resolved: dict
 
 
 def prepare_baseline(config: Any, workdir: str,
