@@ -1,5 +1,5 @@
 """Evaluation sharded over several devices (simulated CPU devices in a subprocess) equals one
-device; padding of a non-divisible episode count; argument errors (issues 3 and 7)."""
+device; padding of a non-divisible episode count; argument errors."""
 
 import textwrap
 
@@ -82,6 +82,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_evaluation_equals_one_device():
     run_python_script(SCRIPT, "SHARDED EVAL OK")
 
