@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from dstacks_jax.envs.evaluate import EvalResult, Policy, Trajectories, evaluate, make_evaluate
+from dstacks_jax.envs.evaluate import (EvalResult, ParamPolicy, Policy, Trajectories, evaluate,
+                                       make_evaluate, make_sweep_evaluate)
 from dstacks_jax.envs.locomotion import Locomotion
 from dstacks_jax.envs.maze2d import Maze2D
 from dstacks_jax.envs.physics import PHYSICS_NAMES
@@ -64,6 +65,7 @@ def make(name: str, **options):
 
 __all__ = [
     "ACTION_TRANSFORMS", "ENV_NAMES", "POMDP_PRESETS", "PHYSICS_NAMES", "REFERENCE_RETURNS",
-    "ActionTransform", "EvalResult", "Locomotion", "Maze2D", "ObservationOcclusion", "Policy",
-    "Trajectories", "evaluate", "make", "make_evaluate", "normalized_score",
+    "ActionTransform", "EvalResult", "Locomotion", "Maze2D", "ObservationOcclusion",
+    "ParamPolicy", "Policy", "Trajectories", "evaluate", "make", "make_evaluate",
+    "make_sweep_evaluate", "normalized_score",
 ]

@@ -65,6 +65,29 @@ class Policy(NamedTuple):
                   tuple[jax.Array, PolicyState]]
 
 
+class ParamPolicy(NamedTuple):
+    """A policy whose parameters are arguments of the compiled rollout, not constants.
+
+    init(args, obs, goal, key) -> PolicyState; act(args, state, obs, goal, key, previous_reward)
+    -> (action, PolicyState); `args` is any pytree (e.g. a Decision Stack's `PlannerInputs`),
+    shared by every episode. `make_evaluate(policy, ...)` then returns evaluate_fn(key, args),
+    which compiles once per shapes of `args`: new weights or settings of the same shapes reuse
+    the program. `make_sweep_evaluate` runs a batch of `args` in one program.
+    """
+
+    init: Callable[[Any, jax.Array, jax.Array, jax.Array], PolicyState]
+    act: Callable[[Any, PolicyState, jax.Array, jax.Array, jax.Array, jax.Array],
+                  tuple[jax.Array, PolicyState]]
+
+
+def as_param_policy(policy: Policy | ParamPolicy) -> ParamPolicy:
+    """A ParamPolicy of either kind (a Policy ignores its args)."""
+    if isinstance(policy, ParamPolicy):
+        return policy
+    return ParamPolicy(init=lambda args, *rest: policy.init(*rest),
+                       act=lambda args, *rest: policy.act(*rest))
+
+
 class Trajectories(NamedTuple):
     """observations: [N, T, obs_dim] (o_t, the policy's input at step t);
     actions: [N, T, act_dim]; rewards: [N, T] (0 after the episode ended);
@@ -132,23 +155,26 @@ def _with_backend(env, backend: str):
     return env
 
 
-def _scan_episodes(policy: Policy, env, reset_keys: jax.Array, init_keys: jax.Array,
+def _scan_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: jax.Array,
                    keys_at: Callable, xs: Any, keep_traj: bool,
-                   report: Callable[[jax.Array], None]):
+                   report: Callable[[jax.Array], None], args: Any = (),
+                   args_axes: Any = None):
     """The rollout of M = len(reset_keys) episodes as one lax.scan over `xs` (one entry per
-    step); keys_at(x) -> (t, [M] policy keys of step t). Returns (returns [M], lengths [M],
+    step); keys_at(x) -> (t, [M] policy keys of step t). `args` go to the policy, vmapped over
+    episodes with `args_axes` (None: shared by all). Returns (returns [M], lengths [M],
     Trajectories | None)."""
     m = reset_keys.shape[0]
-    act = jax.vmap(policy.act)
+    act = jax.vmap(policy.act, in_axes=(args_axes, 0, 0, 0, 0, 0))
     env_step = jax.vmap(env.step)
     states = jax.vmap(env.reset)(reset_keys)
     goals = states.info["goal"]
-    pstate = jax.vmap(policy.init)(states.obs, goals, init_keys)
+    pstate = jax.vmap(policy.init, in_axes=(args_axes, 0, 0, 0))(args, states.obs, goals,
+                                                                  init_keys)
 
     def body(carry, x):
         states, pstate, done, ret, length, previous_reward = carry
         t, keys = keys_at(x)
-        actions, pstate = act(pstate, states.obs, goals, keys, previous_reward)
+        actions, pstate = act(args, pstate, states.obs, goals, keys, previous_reward)
         nxt = env_step(states, actions)
         alive = ~done
         # where, not multiply: a diverged finished episode may hold NaNs.
@@ -170,18 +196,67 @@ def _scan_episodes(policy: Policy, env, reset_keys: jax.Array, init_keys: jax.Ar
     return returns, lengths, traj
 
 
-def _rollout_fn(policy: Policy, env, num_episodes: int, max_steps: int, keep_traj: bool,
-                progress: Callable[[int, int], None] | None = None):
-    """Returns rollout(key) -> (returns [N], lengths [N], Trajectories | None)."""
+def _rollout_fn(policy: Policy | ParamPolicy, env, num_episodes: int, max_steps: int,
+                keep_traj: bool, progress: Callable[[int, int], None] | None = None):
+    """Returns rollout(key, args=()) -> (returns [N], lengths [N], Trajectories | None)."""
     n = num_episodes
     report = _progress_reporter(progress, max_steps)
+    policy = as_param_policy(policy)
 
-    def rollout(key: jax.Array):
+    def rollout(key: jax.Array, args: Any = ()):
         k_reset, k_init, k_act = jax.random.split(key, 3)
         keys_at = lambda t: (t, jax.random.split(jax.random.fold_in(k_act, t), n))
         return _scan_episodes(policy, env, jax.random.split(k_reset, n),
                               jax.random.split(k_init, n), keys_at, jnp.arange(max_steps),
-                              keep_traj, report)
+                              keep_traj, report, args)
+
+    return rollout
+
+
+def _sweep_size(args: Any, axes: Any) -> int:
+    """S, the common leading size of the leaves of `args` that `axes` (a prefix of `args`, 0 or
+    None per subtree) marks as swept; ValueError when none is swept or the sizes differ."""
+    sizes = []
+
+    def visit(axis, subtree):
+        if axis is None:
+            return
+        if axis != 0:
+            raise ValueError(f"sweep axes must be 0 or None, got {axis!r}")
+        sizes.extend(int(jnp.shape(leaf)[0]) if jnp.ndim(leaf) else -1
+                     for leaf in jax.tree.leaves(subtree))
+
+    jax.tree.map(visit, axes, args, is_leaf=lambda x: x is None)
+    if not sizes:
+        raise ValueError("the sweep axes mark no leaf of args as swept (axis 0)")
+    if min(sizes) < 1 or len(set(sizes)) != 1:
+        raise ValueError(f"every swept leaf needs the same leading sweep size >= 1, got "
+                         f"{sorted(set(sizes))} (-1: a scalar)")
+    return sizes[0]
+
+
+def _sweep_rollout_fn(policy: ParamPolicy, env, num_episodes: int, max_steps: int,
+                      keep_traj: bool, axes: Any):
+    """Returns rollout(key, args) -> (returns [S, N], lengths [S, N], Trajectories | None with
+    [S, N, ...] leaves): S sweep values x N episodes as S * N episodes of one scan. Every sweep
+    value runs the same N episode keys (the same initial states and sampling noise), so the
+    differences between values are the values' effect alone."""
+    n = num_episodes
+
+    def rollout(key: jax.Array, args: Any):
+        s = _sweep_size(args, axes)
+        k_reset, k_init, k_act = jax.random.split(key, 3)
+        tile = lambda k: jnp.tile(k, (s, 1))
+        keys_at = lambda t: (t, tile(jax.random.split(jax.random.fold_in(k_act, t), n)))
+        # Episode e = v * N + i runs sweep value v: the swept leaves repeated N times each.
+        repeat = lambda sub: jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), sub)
+        per_episode = jax.tree.map(lambda axis, sub: sub if axis is None else repeat(sub),
+                                   axes, args, is_leaf=lambda x: x is None)
+        returns, lengths, traj = _scan_episodes(
+            policy, env, tile(jax.random.split(k_reset, n)), tile(jax.random.split(k_init, n)),
+            keys_at, jnp.arange(max_steps), keep_traj, lambda t: None, per_episode, axes)
+        unflatten = lambda x: jnp.reshape(x, (s, n) + x.shape[1:])
+        return unflatten(returns), unflatten(lengths), jax.tree.map(unflatten, traj)
 
     return rollout
 
@@ -231,12 +306,15 @@ def _result(env_name: str, returns, lengths, traj, backend: str) -> EvalResult:
                       backend, traj)
 
 
-def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | None = None,
-                  backend: str = "auto", return_trajectories: bool = False,
+def make_evaluate(policy: Policy | ParamPolicy, env, num_episodes: int, *,
+                  max_steps: int | None = None, backend: str = "auto",
+                  return_trajectories: bool = False,
                   devices: Sequence[jax.Device] | str | None = None,
                   progress: Callable[[int, int], None] | None = None
-                  ) -> Callable[[jax.Array], EvalResult]:
-    """Builds (and jits once) evaluate_fn(key) -> EvalResult; reuse it to avoid recompiles.
+                  ) -> Callable[..., EvalResult]:
+    """Builds (and jits once) evaluate_fn(key, args=()) -> EvalResult; reuse it to avoid
+    recompiles. `args` is the ParamPolicy's argument (a Policy takes none): a traced argument of
+    the compiled rollout, so new values of the same shapes do not compile again.
 
     devices: None (one device, the default), "all" or a sequence of devices to shard the
     episodes over (see the module docstring).
@@ -259,20 +337,59 @@ def make_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | No
 
     run_rollout = rollout  # the jitted function, or its ahead-of-time executable once compiled
 
-    def evaluate_fn(key: jax.Array) -> EvalResult:
-        returns, lengths, traj = run_rollout(key)
+    needs_args = isinstance(policy, ParamPolicy)
+
+    def evaluate_fn(key: jax.Array, args: Any = ()) -> EvalResult:
+        if needs_args and isinstance(args, tuple) and not args:
+            raise ValueError("a ParamPolicy's evaluate_fn needs its args: evaluate_fn(key, args)")
+        returns, lengths, traj = run_rollout(key, args)
         return _result(name, returns, lengths, traj, physics)
 
-    def precompile(key: jax.Array) -> float:
+    def precompile(key: jax.Array, args: Any = ()) -> float:
         """Compiles the rollout ahead of time; returns the seconds it took. A timed call after
         it measures execution alone, so a long rollout need not run twice to be timed."""
         nonlocal run_rollout
         start = time.perf_counter()
-        run_rollout = rollout.lower(key).compile()
+        run_rollout = rollout.lower(key, args).compile()
         return time.perf_counter() - start
 
     evaluate_fn.precompile = precompile
     return evaluate_fn
+
+
+def make_sweep_evaluate(policy: ParamPolicy, env, num_episodes: int, axes: Any, *,
+                        max_steps: int | None = None, backend: str = "auto",
+                        return_trajectories: bool = False
+                        ) -> Callable[[jax.Array, Any], list[EvalResult]]:
+    """Builds sweep_fn(key, args) -> [EvalResult per sweep value]: a batch of S policy arguments
+    evaluated in ONE compiled rollout of S x num_episodes episodes (one device).
+
+    axes: a prefix of `args` (as jax.vmap's in_axes), 0 where the leaves carry the sweep on their
+    leading axis (size S), None where they are shared; e.g. for a Decision Stack's PlannerInputs
+    with target_return of shape [S]: `inputs.replace(params=None, normalizers=None,
+    target_return=0, controls=None)`. Every sweep value runs the same episode keys (the same
+    initial states and sampling noise). Compiles once per S and shapes.
+    """
+    policy = as_param_policy(policy)
+    max_steps = _checked_steps(env, num_episodes, max_steps)
+    name = getattr(env, "name", "")
+    rollouts: dict[int, tuple[str, Callable]] = {}
+
+    def sweep_fn(key: jax.Array, args: Any) -> list[EvalResult]:
+        s = _sweep_size(args, axes)
+        if s not in rollouts:  # the physics backend depends on the number of episodes run
+            physics = _auto_backend(backend, env, s * num_episodes)
+            fn = _sweep_rollout_fn(policy, _with_backend(env, physics), num_episodes, max_steps,
+                                   return_trajectories, axes)
+            rollouts[s] = (physics, jax.jit(fn))
+        physics, rollout = rollouts[s]
+        returns, lengths, traj = rollout(key, args)
+        returns, lengths = np.asarray(returns), np.asarray(lengths)
+        return [_result(name, returns[v], lengths[v],
+                        None if traj is None else jax.tree.map(lambda x: x[v], traj), physics)
+                for v in range(s)]
+
+    return sweep_fn
 
 
 def evaluate(policy: Policy, env, num_episodes: int, key: jax.Array, *,
@@ -354,15 +471,17 @@ def _episode_keys_fn(num_episodes: int, padded: int, max_steps: int):
     return keys
 
 
-def _local_rollout_fn(policy: Policy, env, max_steps: int, keep_traj: bool):
-    """rollout(reset_keys [M], init_keys [M], step_keys [M, T]) -> (returns [M], lengths [M],
-    Trajectories | None): the single-device scan on one device's M episodes, its keys given
-    instead of drawn."""
+def _local_rollout_fn(policy: Policy | ParamPolicy, env, max_steps: int, keep_traj: bool):
+    """rollout(reset_keys [M], init_keys [M], step_keys [M, T], args) -> (returns [M],
+    lengths [M], Trajectories | None): the single-device scan on one device's M episodes, its
+    keys given instead of drawn, the policy's args replicated."""
+    policy = as_param_policy(policy)
 
-    def rollout(reset_keys: jax.Array, init_keys: jax.Array, step_keys: jax.Array):
+    def rollout(reset_keys: jax.Array, init_keys: jax.Array, step_keys: jax.Array,
+                args: Any = ()):
         xs = (jnp.arange(max_steps), jnp.swapaxes(step_keys, 0, 1))
         return _scan_episodes(policy, env, reset_keys, init_keys, lambda x: x, xs, keep_traj,
-                              lambda t: None)
+                              lambda t: None, args)
 
     return rollout
 
@@ -372,7 +491,8 @@ class RolloutProgram(NamedTuple):
     count traces (benchmarks/evaluate.py).
 
     prepare(key) -> args of fn: (key,) on one device; on several, the episode keys placed with
-      NamedSharding(mesh, P("episodes")) (a jitted function).
+      NamedSharding(mesh, P("episodes")) (a jitted function). For a ParamPolicy,
+      prepare(key, policy_args) -> the same followed by policy_args (replicated on a mesh).
     fn(*args) -> (returns [P], lengths [P], Trajectories | None): pure, not jitted.
     in_shardings, out_shardings: for jax.jit (None on one device).
     padded: P, the episodes run (num_episodes rounded up to a multiple of num_devices; the
@@ -395,7 +515,8 @@ class RolloutProgram(NamedTuple):
         return jax.jit(fn, in_shardings=self.in_shardings, out_shardings=self.out_shardings)
 
 
-def rollout_program(policy: Policy, env, num_episodes: int, *, max_steps: int | None = None,
+def rollout_program(policy: Policy | ParamPolicy, env, num_episodes: int, *,
+                    max_steps: int | None = None,
                     backend: str = "auto", return_trajectories: bool = False,
                     devices: Sequence[jax.Device] | str | None = None) -> RolloutProgram:
     """The rollout of make_evaluate(...) with the same arguments (module docstring for the
@@ -407,8 +528,8 @@ def rollout_program(policy: Policy, env, num_episodes: int, *, max_steps: int | 
         fn = _rollout_fn(policy, _with_backend(env, physics), num_episodes, max_steps,
                          return_trajectories)
         device = None if devices is None else devices[0]
-        prepare = ((lambda key: (key,)) if device is None
-                   else (lambda key: (jax.device_put(key, device),)))
+        place = (lambda x: x) if device is None else (lambda x: jax.device_put(x, device))
+        prepare = lambda key, *policy_args: tuple(place(x) for x in (key,) + policy_args)
         return RolloutProgram(prepare, fn, None, None, num_episodes, 1, physics)
     physics = sharded_backend(backend, len(devices))
     env = _with_backend(env, physics)
@@ -417,12 +538,20 @@ def rollout_program(policy: Policy, env, num_episodes: int, *, max_steps: int | 
     spec = PartitionSpec(EPISODE_AXIS)
     sharding = NamedSharding(mesh, spec)
     keys_fn = jax.jit(_episode_keys_fn(num_episodes, padded, max_steps), out_shardings=sharding)
+    # A ParamPolicy's args (weights, settings) are replicated on every device.
+    with_args = isinstance(policy, ParamPolicy)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    in_specs = (spec, spec, spec) + ((PartitionSpec(),) if with_args else ())
+    in_shardings = (sharding, sharding, sharding) + ((replicated,) if with_args else ())
+
+    def prepare(key, *policy_args):
+        return keys_fn(key) + tuple(jax.device_put(a, replicated) for a in policy_args)
+
     # check_vma off: MJX's internals are not all annotated for shard_map's varying-axis checks;
     # nothing here communicates across devices, so every output is per-device by construction.
     local = jax.shard_map(_local_rollout_fn(policy, env, max_steps, return_trajectories),
-                          mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec,
-                          check_vma=False)
-    return RolloutProgram(keys_fn, local, sharding, sharding, padded, mesh.size, physics)
+                          mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
+    return RolloutProgram(prepare, local, in_shardings, sharding, padded, mesh.size, physics)
 
 
 def _make_sharded_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | None,
@@ -442,19 +571,19 @@ def _make_sharded_evaluate(policy: Policy, env, num_episodes: int, *, max_steps:
     name = getattr(env, "name", "")
     n = num_episodes
 
-    def evaluate_fn(key: jax.Array) -> EvalResult:
-        returns, lengths, traj = run_rollout(*program.prepare(key))
+    def evaluate_fn(key: jax.Array, *policy_args) -> EvalResult:
+        returns, lengths, traj = run_rollout(*program.prepare(key, *policy_args))
         # The padding episodes (if any) are dropped here.
         if traj is not None and program.padded != n:
             traj = jax.tree.map(lambda x: x[:n], traj)
         return _result(name, np.asarray(returns)[:n], np.asarray(lengths)[:n], traj,
                        program.backend)
 
-    def precompile(key: jax.Array) -> float:
+    def precompile(key: jax.Array, *policy_args) -> float:
         """As the single-device path's: compiles the sharded rollout ahead of time."""
         nonlocal run_rollout
         start = time.perf_counter()
-        run_rollout = rollout.lower(*program.prepare(key)).compile()
+        run_rollout = rollout.lower(*program.prepare(key, *policy_args)).compile()
         return time.perf_counter() - start
 
     evaluate_fn.precompile = precompile
@@ -465,18 +594,19 @@ def _on_device(evaluate_fn: Callable[[jax.Array], EvalResult], device: jax.Devic
                ) -> Callable[[jax.Array], EvalResult]:
     """evaluate_fn run on `device` (the single-device path on a chosen device)."""
 
-    def run(key: jax.Array) -> EvalResult:
+    def run(key: jax.Array, *policy_args) -> EvalResult:
         with jax.default_device(device):
-            return evaluate_fn(jax.device_put(key, device))
+            return evaluate_fn(*jax.device_put((key,) + policy_args, device))
 
-    def precompile(key: jax.Array) -> float:
+    def precompile(key: jax.Array, *policy_args) -> float:
         with jax.default_device(device):
-            return evaluate_fn.precompile(jax.device_put(key, device))
+            return evaluate_fn.precompile(*jax.device_put((key,) + policy_args, device))
 
     run.precompile = precompile
     return run
 
 
-__all__ = ["BACKENDS", "EPISODE_AXIS", "EvalResult", "HOST_PHYSICS_MAX_SEEDS", "Policy",
-           "RolloutProgram", "Trajectories", "choose_backend", "evaluate", "make_evaluate",
-           "padded_episodes", "resolve_devices", "rollout_program", "sharded_backend"]
+__all__ = ["BACKENDS", "EPISODE_AXIS", "EvalResult", "HOST_PHYSICS_MAX_SEEDS", "ParamPolicy",
+           "Policy", "RolloutProgram", "Trajectories", "as_param_policy", "choose_backend",
+           "evaluate", "make_evaluate", "make_sweep_evaluate", "padded_episodes",
+           "resolve_devices", "rollout_program", "sharded_backend"]

@@ -139,7 +139,8 @@ def make_action_diffusion(cfg: StackConfig) -> Module:
         values = jnp.concatenate(
             [_inputs(cfg, context.observations, context.rewards), context.actions], axis=-1)
         x = model.sample(params, values, fixed_entries(values.shape[0], context.position),
-                         context.goal, key)
+                         context.goal, key, guidance_weight=context.guidance_weight,
+                         temperature=context.temperature)
         return _actions_from(x[..., in_dim:], context.position, cfg.replan_every)
 
     return Module("action", "diffusion", model.init, loss, sample, length)

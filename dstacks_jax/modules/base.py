@@ -56,6 +56,8 @@ class Context:
     diffusion observation module (e.g. the goal at the final positions), on top of the history.
     previous_plan: [B, L, obs_dim] plan of the last call, for warm-started diffusion; shift: how
     many steps the window moved since then.
+    guidance_weight / temperature: [] sampling controls of a diffusion module (traced; None = the
+    module config's values); other kinds ignore them.
     """
 
     observations: jax.Array
@@ -67,6 +69,8 @@ class Context:
     obs_inpaint_values: jax.Array | None = None
     previous_plan: jax.Array | None = None
     shift: jax.Array | None = None
+    guidance_weight: jax.Array | None = None
+    temperature: jax.Array | None = None
 
 
 class Module(NamedTuple):

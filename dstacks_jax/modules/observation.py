@@ -58,7 +58,9 @@ def make_observation_diffusion(cfg: StackConfig) -> Module:
             values = jnp.where(fixed, values, context.obs_inpaint_values)
             fixed = fixed | context.obs_inpaint_mask
         return model.sample(params, values, fixed, context.goal, key,
-                            previous=context.previous_plan, shift=context.shift)
+                            previous=context.previous_plan, shift=context.shift,
+                            guidance_weight=context.guidance_weight,
+                            temperature=context.temperature)
 
     return Module("observation", "diffusion", model.init, loss, sample, horizon)
 

@@ -108,6 +108,8 @@ def make_reward_diffusion(cfg: StackConfig) -> Module:
     def sample(params, context: Context, key):
         values = jnp.concatenate([context.observations, context.rewards[..., None]], axis=-1)
         fixed = fixed_entries(values.shape[0], context.position)
-        return model.sample(params, values, fixed, context.goal, key)[..., -1]
+        return model.sample(params, values, fixed, context.goal, key,
+                            guidance_weight=context.guidance_weight,
+                            temperature=context.temperature)[..., -1]
 
     return Module("reward", "diffusion", model.init, loss, sample, length)

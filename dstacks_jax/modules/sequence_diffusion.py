@@ -67,12 +67,21 @@ def make_sequence_diffusion(cfg: ModuleConfig, channels: int, length: int,
                                  loss_weights=pad(weights, 0.0), cond_dropout=dcfg.cond_dropout,
                                  predict_epsilon=dcfg.predict_epsilon)
 
-    def sample(params, values, fixed, goal, key, previous=None, shift=None):
-        """Draws [B, length, channels]; entries where `fixed` equal `values` exactly."""
+    def sample(params, values, fixed, goal, key, previous=None, shift=None,
+               guidance_weight=None, temperature=None):
+        """Draws [B, length, channels]; entries where `fixed` equal `values` exactly.
+
+        guidance_weight, temperature: scalars (traced or not) or [B]; None takes the config's
+        value. Passing them as jit arguments sweeps them without recompiling.
+        """
         values = pad(values, 0.0)
         inpaint = gd.Inpaint(mask=pad(fixed, True), values=values)
-        common = dict(cond=goal, inpaint=inpaint, guidance_weight=dcfg.guidance_weight,
-                      use_guidance=dcfg.use_guidance, temperature=dcfg.temperature,
+        if guidance_weight is None:
+            guidance_weight = dcfg.guidance_weight
+        if temperature is None:
+            temperature = dcfg.temperature
+        common = dict(cond=goal, inpaint=inpaint, guidance_weight=guidance_weight,
+                      use_guidance=dcfg.use_guidance, temperature=temperature,
                       clip_denoised=dcfg.clip_denoised, predict_epsilon=dcfg.predict_epsilon)
         denoise_fn = staged_denoiser(params) if dcfg.step_tables else denoiser(params)
         if previous is not None and dcfg.warm_start_steps > 0:
