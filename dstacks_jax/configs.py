@@ -40,8 +40,9 @@ class UnetConfig:
 class DiffusionConfig:
     """Noise schedule, training objective and sampler of one diffusion module.
 
-    guidance_weight and temperature are traced at sampling time (sweepable without recompiling);
-    the step counts are static.
+    guidance_weight and temperature are the defaults of the planner's traced `PlanControls`
+    (stack.py): passed as arguments of the compiled planner, other values reuse the program and
+    sweep in one batch. The step counts and the flags are static.
     """
 
     num_steps: int = 200

@@ -1,6 +1,7 @@
 """Traced planner inputs (one compile for any checkpoint / target / controls), sweeps in one
 program, and the embedding API: a live planner and its jax.export artifact."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -41,7 +42,8 @@ class CompileCount:
 
 def _hopper_stack(**overrides):
     """A tiny return-conditioned stack of hopper's sizes: guided observation diffusion, MLPs."""
-    cfg = tiny_stack_config("diffusion", "mlp", "mlp", obs_dim=11, act_dim=3, **overrides)
+    fields = dict(observation="diffusion", reward="mlp", action="mlp", obs_dim=11, act_dim=3)
+    cfg = tiny_stack_config(**{**fields, **overrides})
     return DecisionStack(cfg, tiny_dataset(cfg).normalizers)
 
 
@@ -73,8 +75,9 @@ def test_checkpoints_targets_and_guidance_share_one_compile(key):
 def test_traced_controls_equal_the_config_values(key):
     base = _hopper_stack()
     params = base.init_params(key)
-    heavy = _hopper_stack(observation=tiny_module("diffusion", guidance_weight=2.5,
-                                                  temperature=0.8))
+    heavy = _hopper_stack()
+    heavy = DecisionStack(dataclasses.replace(heavy.config, observation=tiny_module(
+        "diffusion", guidance_weight=2.5, temperature=0.8)), base.normalizers)
     obs0 = jnp.linspace(-0.2, 0.2, 11)
     goal = jnp.asarray([0.7])
 
@@ -130,10 +133,10 @@ def test_sweeps_run_in_one_program_and_match_single_runs(key):
     results = make_sweep_evaluate(stack.as_param_policy(), env, 2, axes, **kw)(key, inputs)
     alone = single(key, stack.planner_inputs(params, 0.8, stack.controls(guidance_weight=4.0)))
     np.testing.assert_allclose(results[2].returns, alone.returns, rtol=1e-4, atol=1e-4)
+    both = axes.replace(target_return=0)
     with pytest.raises(ValueError, match="same leading sweep size"):
-        bad = controls.replace(guidance_weight={"observation": weights[:2]})
-        make_sweep_evaluate(stack.as_param_policy(), env, 2, axes, **kw)(
-            key, inputs.replace(controls=bad, target_return=jnp.zeros(3)))
+        make_sweep_evaluate(stack.as_param_policy(), env, 2, both, **kw)(
+            key, inputs.replace(target_return=jnp.zeros(2)))
 
 
 @pytest.fixture(scope="module")
@@ -237,3 +240,25 @@ def test_exported_planner_runs_without_the_package(workdir, tmp_path, key):
         np.testing.assert_allclose(exported[t - 1], np.asarray(action), atol=1e-4)
     params, controls = load_exported_params(str(out))
     assert len(params) == len(jax.tree.leaves(planner.params)) and len(controls) == 2
+
+
+def test_sweep_inputs_name_what_is_wrong(key):
+    from dstacks_jax.configs import ConfigError
+    from dstacks_jax.sweeps import sweep_inputs
+
+    stack = _hopper_stack()
+    params = jax.eval_shape(stack.init_params, key)
+    inputs, axes = sweep_inputs(stack, params, "guidance_weight", [1.0, 2.0], 0.8)
+    assert inputs.controls.guidance_weight["observation"].shape == (2,)
+    assert axes.controls.guidance_weight == {"observation": 0} and axes.target_return is None
+    with pytest.raises(ConfigError, match="--sweep must be one of"):
+        sweep_inputs(stack, params, "temperature_x", [1.0])
+    unguided = DecisionStack(dataclasses.replace(
+        stack.config, observation=tiny_module("diffusion", use_guidance=False)), stack.normalizers)
+    with pytest.raises(ConfigError, match="use_guidance=False"):
+        sweep_inputs(unguided, params, "guidance_weight", [1.0], 0.8)
+    goal_stack = DecisionStack(tiny_stack_config("diffusion", "mlp", "mlp", goal_dim=2,
+                                                 goal_kind="hindsight", goal_obs_dims=(0, 1)),
+                               stack.normalizers)
+    with pytest.raises(ConfigError, match="needs a return-conditioned stack"):
+        sweep_inputs(goal_stack, params, "target_return", [0.5])
