@@ -108,4 +108,39 @@ def run_sweep(stack: DecisionStack, params: dict, env, sweep: str, values: Seque
     return report
 
 
-__all__ = ["SWEEPS", "plot_sweep", "run_sweep", "sweep_inputs"]
+def parse_values(text: str) -> list[float]:
+    """'0.5,0.7,0.9' -> [0.5, 0.7, 0.9]; ConfigError naming --values otherwise."""
+    try:
+        values = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"--values must be comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise ConfigError("--values must list at least one number")
+    return values
+
+
+def sweep_workdir(experiment, workdir: str, sweep: str, values: Sequence[float]) -> dict:
+    """The sweep of the latest checkpoint in `workdir` with the experiment's env and eval
+    settings (episodes per value, seed, backend, max_steps, target return of a guidance sweep);
+    writes sweep_<sweep>.json / .png into `workdir`."""
+    from dstacks_jax.checkpoints import load_checkpoint, stack_params
+    from dstacks_jax.experiment import env_name_for, make_experiment_env
+
+    stack, state, _, _ = load_checkpoint(os.path.join(workdir, "checkpoints"))
+    env = make_experiment_env(experiment)
+    cfg = stack.config
+    if env.observation_size != cfg.obs_dim or env.action_size != cfg.act_dim:
+        raise ConfigError(
+            f"env {env_name_for(experiment)} has observation/action sizes "
+            f"({env.observation_size}, {env.action_size}) but the stack was trained on "
+            f"({cfg.obs_dim}, {cfg.act_dim})")
+    ecfg = experiment.eval
+    target = ecfg.target_return if cfg.goal_kind == "return" else None
+    return run_sweep(stack, stack_params(state, ecfg.use_ema), env, sweep, values,
+                     num_episodes=ecfg.num_episodes, key=jax.random.PRNGKey(ecfg.seed),
+                     target_return=target, max_steps=ecfg.max_steps or None,
+                     backend=ecfg.backend, workdir=workdir,
+                     label=experiment.data.name or env_name_for(experiment))
+
+
+__all__ = ["SWEEPS", "parse_values", "plot_sweep", "run_sweep", "sweep_inputs", "sweep_workdir"]
