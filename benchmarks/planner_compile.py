@@ -17,8 +17,11 @@ Per evaluation: `first_call_s` (wall seconds of the call, compilation included, 
 program is the full evaluation's (one `lax.scan` over time), and its size does not depend on the
 number of steps, while executing paper-size DDPM plans on a CPU would take hours.
 
-  nice -n 5 python -m benchmarks.planner_compile --preset=paper \
-      --out=results/bench/planner_compile_new_checkpoint_cpu.json
+  nice -n 5 python -m benchmarks.planner_compile --preset=paper --bench_modes=traced \
+      --out=/tmp/planner_compile_traced.json
+
+results/bench/planner_recompile_cpu_paper.json holds the closure rows measured on the code before
+traced inputs existed (the closure path was the only one) and the traced rows after.
 """
 
 from __future__ import annotations
