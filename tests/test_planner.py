@@ -262,3 +262,19 @@ def test_sweep_inputs_name_what_is_wrong(key):
                                stack.normalizers)
     with pytest.raises(ConfigError, match="needs a return-conditioned stack"):
         sweep_inputs(goal_stack, params, "target_return", [0.5])
+
+
+def test_sweep_of_a_work_dir_writes_numbers_and_plot(workdir):
+    from dstacks_jax.configs import EnvConfig, EvalConfig, ExperimentConfig
+    from dstacks_jax.sweeps import sweep_workdir
+
+    experiment = ExperimentConfig(env=EnvConfig(name="hopper"), eval=EvalConfig(
+        num_episodes=2, max_steps=3, target_return=0.8, backend="cpu"))
+    report = sweep_workdir(experiment, workdir, "target_return", [0.4, 0.9])
+    with open(os.path.join(workdir, "sweep_target_return.json")) as f:
+        saved = json.load(f)
+    assert saved == json.loads(json.dumps(report))
+    assert [row["value"] for row in saved["values"]] == pytest.approx([0.4, 0.9])
+    assert all(len(row["scores"]) == 2 and np.isfinite(row["score_mean"])
+               for row in saved["values"])
+    assert os.path.getsize(os.path.join(workdir, "sweep_target_return.png")) > 1000

@@ -4,6 +4,11 @@ The policy is written unbatched and vmapped here; every step calls it once on th
 whole batch. Episodes that end (`state.done`) keep stepping inside the batch but stop
 accumulating reward and length (done-masks), so all shapes stay static.
 
+Policies. A `Policy` holds its weights as constants of the compiled rollout (each new value
+compiles again). A `ParamPolicy` takes them as an argument: `make_evaluate` then returns
+evaluate_fn(key, args), compiled once per shapes of `args`, and `make_sweep_evaluate` runs a
+batch of S args (e.g. target returns or guidance weights) as S x N episodes of one program.
+
 Physics backend ("auto" picks by platform, `choose_backend`):
   * "mjx": MJX physics inside the scan (the GPU path);
   * "cpu": MuJoCo C physics through `jax.pure_callback` inside the same scan, the
