@@ -1,4 +1,5 @@
-"""The `dstacks` command: `dstacks <run|train|evaluate|datagen> --config FILE [--config.x=y ...]`.
+"""The `dstacks` command: `dstacks <run|train|evaluate|datagen|sweep> --config FILE [--config.x=y ...]`
+and `dstacks export --workdir DIR --out DIR`.
 
 Thin on purpose: parse flags (absl + ml_collections config_flags, config locked so unknown keys
 fail), read them once into `Options`, call the command's function from `COMMANDS` (one library
@@ -38,6 +39,15 @@ def _define_flags() -> None:
     for role in MODULE_ROLES:
         flags.DEFINE_string(f"{role}_checkpoint", None,
                             f"evaluate: take the {role} module from this checkpoint directory")
+    flags.DEFINE_enum("sweep", None, ["target_return", "guidance_weight"],
+                      "sweep: what to sweep (guidance_weight: the observation module's, at "
+                      "eval.target_return)")
+    flags.DEFINE_string("values", None, "sweep: comma-separated values, e.g. 0.5,0.7,0.9")
+    flags.DEFINE_string("out", None, "export: the directory to write the artifacts into")
+    flags.DEFINE_integer("batch_size", 1, "export: number of environments the exported planner "
+                         "steps at once")
+    flags.DEFINE_string("platforms", "", "export: comma-separated jax.export platforms, e.g. "
+                        "cpu,cuda ('' = the current backend)")
 
 
 _define_flags()
@@ -53,6 +63,8 @@ class Options:
       overwrite: delete the work directory before training instead of resuming.
       progress: progress bars on stderr.
       module_checkpoints: role -> checkpoint directory of the --<role>_checkpoint flags given.
+      sweep, values: sweep: what to sweep and the comma-separated values (None if not given).
+      out, batch_size, platforms: export: output directory, environments per call, platforms.
     """
 
     config: Any
@@ -60,6 +72,11 @@ class Options:
     overwrite: bool
     progress: bool
     module_checkpoints: Mapping[str, str]
+    sweep: str | None = None
+    values: str | None = None
+    out: str | None = None
+    batch_size: int = 1
+    platforms: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +85,7 @@ class Command:
 
     summary: str
     run: Callable[[Options], None]
+    needs_config: bool = True  # False: everything comes from the checkpoint (export)
 
 
 def _usage() -> str:
@@ -104,14 +122,20 @@ def _read_options(flag_values: flags.FlagValues) -> Options:
     """The Options of parsed flags (--config must be set)."""
     if flag_values.workdir:
         workdir = os.path.expanduser(flag_values.workdir)
+    elif flag_values.config is None:
+        workdir = ""
     else:
         name = os.path.splitext(os.path.basename(flag_values["config"].config_filename))[0]
         workdir = os.path.join("workdirs", name.split(":")[0])
     checkpoints = {role: flag_values[f"{role}_checkpoint"].value for role in MODULE_ROLES
                    if flag_values[f"{role}_checkpoint"].value}
+    platforms = tuple(p.strip() for p in flag_values.platforms.split(",") if p.strip())
     return Options(config=flag_values.config, workdir=workdir, overwrite=flag_values.overwrite,
                    progress=flag_values.progress,
-                   module_checkpoints=types.MappingProxyType(checkpoints))
+                   module_checkpoints=types.MappingProxyType(checkpoints),
+                   sweep=flag_values.sweep, values=flag_values.values,
+                   out=flag_values.out and os.path.expanduser(flag_values.out),
+                   batch_size=flag_values.batch_size, platforms=platforms)
 
 
 def _train(options: Options) -> tuple:
@@ -241,6 +265,39 @@ def _datagen_command(options: Options) -> None:
     print(f"wrote {path}")
 
 
+def _sweep_command(options: Options) -> None:
+    from dstacks_jax.experiment.spec import parse_experiment
+    from dstacks_jax.sweeps import parse_values, sweep_workdir
+
+    if options.sweep is None or options.values is None:
+        _fail("sweep needs --sweep (target_return or guidance_weight) and --values, e.g. "
+              "--sweep=target_return --values=0.5,0.7,0.9")
+    experiment, _ = parse_experiment(options.config)
+    report = sweep_workdir(experiment, options.workdir, options.sweep,
+                           parse_values(options.values))
+    for row in report["values"]:
+        print(f"{options.sweep}={row['value']:g}: normalised score {row['score_mean']:.1f} "
+              f"+- {row['score_stderr']:.1f}")
+    stem = os.path.join(options.workdir, f"sweep_{options.sweep}")
+    print(f"{report['num_episodes']} episodes per value in one program "
+          f"({report['wall_time_s']:.0f} s); {stem}.json, {stem}.png")
+
+
+def _export_command(options: Options) -> None:
+    from dstacks_jax.planner import export_planner, load_planner
+
+    if not options.workdir or not options.out:
+        _fail("export needs --workdir (a trained work dir or checkpoint dir) and --out")
+    if options.batch_size < 1:
+        _fail(f"--batch_size must be >= 1, got {options.batch_size}")
+    planner = load_planner(options.workdir)
+    meta = export_planner(planner, options.out, batch_size=options.batch_size,
+                          platforms=options.platforms or None)
+    print(f"wrote the planner for {meta['batch_size']} environment(s) on "
+          f"{','.join(meta['platforms'])} to {options.out} (init.jaxexport, act.jaxexport, "
+          f"params.npz, planner.json)")
+
+
 # The commands, in usage order. A new command is one entry: a summary and a function of Options.
 COMMANDS: Mapping[str, Command] = types.MappingProxyType({
     "run": Command("generate/find the data, train, evaluate on many seeds, write results "
@@ -250,13 +307,19 @@ COMMANDS: Mapping[str, Command] = types.MappingProxyType({
     "evaluate": Command("evaluate the latest checkpoint in --workdir", _evaluate_command),
     "datagen": Command("generate an offline dataset (experiments/datagen/<name>.py)",
                        _datagen_command),
+    "sweep": Command("evaluate the latest checkpoint over --values of --sweep (target_return "
+                     "or guidance_weight) in one batched rollout; writes sweep_<name>.json/.png",
+                     _sweep_command),
+    "export": Command("write --workdir's planner as jax.export artifacts to --out (runs with "
+                      "JAX alone; no --config; docs/planner.md)", _export_command,
+                      needs_config=False),
 })
 
 
 def _dispatch(argv: list[str], command: str) -> None:
     if len(argv) > 1:
         _fail(f"unexpected arguments {argv[1:]}\n{_usage()}")
-    if flags.FLAGS.config is None:
+    if flags.FLAGS.config is None and COMMANDS[command].needs_config:
         _fail(f"--config is required\n{_usage()}")
     if not flags.FLAGS["verbosity"].present:  # orbax logs every save at INFO
         logging.set_verbosity(logging.WARNING)

@@ -278,3 +278,22 @@ def test_sweep_of_a_work_dir_writes_numbers_and_plot(workdir):
     assert all(len(row["scores"]) == 2 and np.isfinite(row["score_mean"])
                for row in saved["values"])
     assert os.path.getsize(os.path.join(workdir, "sweep_target_return.png")) > 1000
+
+
+def _cli(*args):
+    env = {**os.environ, "XLA_FLAGS": "--xla_backend_optimization_level=0"}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return subprocess.run([sys.executable, "-m", "dstacks_jax.cli", *args], capture_output=True,
+                          text=True, env=env, timeout=900, cwd=root)
+
+
+def test_export_command_writes_the_artifacts(workdir, tmp_path):
+    out = tmp_path / "exported"
+    result = _cli("export", f"--workdir={workdir}", f"--out={out}", "--batch_size=2")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert sorted(os.listdir(out)) == ["act.jaxexport", "init.jaxexport", "params.npz",
+                                       "planner.json"]
+    with open(out / "planner.json") as f:
+        assert json.load(f)["batch_size"] == 2
+    missing = _cli("export", f"--workdir={tmp_path / 'nothing'}", f"--out={out}")
+    assert missing.returncode == 2 and "neither a work dir" in missing.stderr
