@@ -35,14 +35,15 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
             f"({env.observation_size}, {env.action_size}) but the stack was trained on "
             f"({cfg.obs_dim}, {cfg.act_dim})")
     ecfg = experiment.eval
-    policy = stack.as_policy(params, ecfg.target_return)
+    # Weights and target are arguments of the compiled rollout: one compile per stack shape.
+    target = ecfg.target_return if cfg.goal_kind == "return" else None
     bar = Progress(ecfg.max_steps or env.episode_length, "evaluate", enabled=progress)
-    run = make_evaluate(policy, env, ecfg.num_episodes, max_steps=ecfg.max_steps or None,
-                        backend=ecfg.backend, return_trajectories=True,
-                        progress=bar if progress else None)
+    run = make_evaluate(stack.as_param_policy(), env, ecfg.num_episodes,
+                        max_steps=ecfg.max_steps or None, backend=ecfg.backend,
+                        return_trajectories=True, progress=bar if progress else None)
     start = time.perf_counter()
     with bar:
-        result = run(jax.random.PRNGKey(ecfg.seed))
+        result = run(jax.random.PRNGKey(ecfg.seed), stack.planner_inputs(params, target))
     wall = time.perf_counter() - start
     report = {
         "env": env_name_for(experiment), "step": step, "num_episodes": ecfg.num_episodes,
