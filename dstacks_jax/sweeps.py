@@ -124,7 +124,7 @@ def sweep_workdir(experiment, workdir: str, sweep: str, values: Sequence[float])
     settings (episodes per value, seed, backend, max_steps, target return of a guidance sweep);
     writes sweep_<sweep>.json / .png into `workdir`."""
     from dstacks_jax.checkpoints import load_checkpoint, stack_params
-    from dstacks_jax.experiment import env_name_for, make_experiment_env
+    from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
 
     stack, state, _, _ = load_checkpoint(os.path.join(workdir, "checkpoints"))
     env = make_experiment_env(experiment)

@@ -264,20 +264,35 @@ def test_sweep_inputs_name_what_is_wrong(key):
         sweep_inputs(goal_stack, params, "target_return", [0.5])
 
 
-def test_sweep_of_a_work_dir_writes_numbers_and_plot(workdir):
-    from dstacks_jax.configs import EnvConfig, EvalConfig, ExperimentConfig
-    from dstacks_jax.sweeps import sweep_workdir
+_SWEEP_EXPERIMENT = textwrap.dedent("""
+    import ml_collections
 
-    experiment = ExperimentConfig(env=EnvConfig(name="hopper"), eval=EvalConfig(
-        num_episodes=2, max_steps=3, target_return=0.8, backend="cpu"))
-    report = sweep_workdir(experiment, workdir, "target_return", [0.4, 0.9])
-    with open(os.path.join(workdir, "sweep_target_return.json")) as f:
+    def get_config():
+        return ml_collections.ConfigDict(dict(
+            seed=0, data=dict(name="hopper-medium"), stack=dict(), train=dict(),
+            env=dict(name="hopper"),
+            eval=dict(num_episodes=2, max_steps=3, target_return=0.8, backend="cpu")))
+""")
+
+
+def test_sweep_command_writes_numbers_and_plot(workdir, tmp_path):
+    experiment = tmp_path / "sweep_experiment.py"
+    experiment.write_text(_SWEEP_EXPERIMENT)
+    result = _cli("sweep", f"--config={experiment}", f"--workdir={workdir}",
+                  "--sweep=guidance_weight", "--values=0.5,3.0")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "guidance_weight=3: normalised score" in result.stdout
+    with open(os.path.join(workdir, "sweep_guidance_weight.json")) as f:
         saved = json.load(f)
-    assert saved == json.loads(json.dumps(report))
-    assert [row["value"] for row in saved["values"]] == pytest.approx([0.4, 0.9])
+    assert [row["value"] for row in saved["values"]] == [0.5, 3.0]
+    assert saved["target_return"] == 0.8 and saved["num_episodes"] == 2
     assert all(len(row["scores"]) == 2 and np.isfinite(row["score_mean"])
                for row in saved["values"])
-    assert os.path.getsize(os.path.join(workdir, "sweep_target_return.png")) > 1000
+    assert saved["values"][0]["returns"] != saved["values"][1]["returns"]
+    assert os.path.getsize(os.path.join(workdir, "sweep_guidance_weight.png")) > 1000
+    bad = _cli("sweep", f"--config={experiment}", f"--workdir={workdir}",
+               "--sweep=target_return", "--values=0.5,high")
+    assert bad.returncode == 2 and "--values must be comma-separated numbers" in bad.stderr
 
 
 def _cli(*args):
