@@ -40,6 +40,16 @@ class CompileCount:
         jax.monitoring.unregister_event_duration_listener(self._listen)
 
 
+@pytest.fixture
+def no_compilation_cache():
+    """The persistent compilation cache (set by other test modules) off, so that every
+    compilation runs and is counted."""
+    enabled = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    yield
+    jax.config.update("jax_enable_compilation_cache", enabled)
+
+
 def _hopper_stack(**overrides):
     """A tiny return-conditioned stack of hopper's sizes: guided observation diffusion, MLPs."""
     fields = dict(observation="diffusion", reward="mlp", action="mlp", obs_dim=11, act_dim=3)
@@ -55,7 +65,7 @@ def _counted(policy, counter):
     return policy._replace(init=init)
 
 
-def test_checkpoints_targets_and_guidance_share_one_compile(key):
+def test_checkpoints_targets_and_guidance_share_one_compile(key, no_compilation_cache):
     stack = _hopper_stack()
     env = envs.make("hopper")
     params = [stack.init_params(jax.random.PRNGKey(i)) for i in (1, 2)]
@@ -107,7 +117,7 @@ def test_traced_controls_equal_the_config_values(key):
         base.act(params, base.init_state(params, obs0, goal, key), obs0, goal, key, 0.0, bad)
 
 
-def test_sweeps_run_in_one_program_and_match_single_runs(key):
+def test_sweeps_run_in_one_program_and_match_single_runs(key, no_compilation_cache):
     stack = _hopper_stack()
     env = envs.make("hopper")
     params = stack.init_params(key)
