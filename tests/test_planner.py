@@ -219,6 +219,7 @@ _EXPORTED_RUNNER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_exported_planner_runs_without_the_package(workdir, tmp_path, key):
     planner = load_planner(workdir)
     out = tmp_path / "exported"
@@ -285,6 +286,7 @@ _SWEEP_EXPERIMENT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sweep_command_writes_numbers_and_plot(workdir, tmp_path):
     experiment = tmp_path / "sweep_experiment.py"
     experiment.write_text(_SWEEP_EXPERIMENT)
@@ -312,6 +314,7 @@ def _cli(*args):
                           text=True, env=env, timeout=900, cwd=root)
 
 
+@pytest.mark.slow
 def test_export_command_writes_the_artifacts(workdir, tmp_path):
     out = tmp_path / "exported"
     result = _cli("export", f"--workdir={workdir}", f"--out={out}", "--batch_size=2")
@@ -322,3 +325,22 @@ def test_export_command_writes_the_artifacts(workdir, tmp_path):
         assert json.load(f)["batch_size"] == 2
     missing = _cli("export", f"--workdir={tmp_path / 'nothing'}", f"--out={out}")
     assert missing.returncode == 2 and "neither a work dir" in missing.stderr
+
+
+def test_planner_compile_benchmark_records_one_compile(tmp_path, no_compilation_cache):
+    from absl import flags
+
+    from benchmarks import planner_compile
+
+    out = tmp_path / "planner_compile.json"
+    flags.FLAGS.unparse_flags()
+    flags.FLAGS(["benchmark", "--preset=tiny", "--diffusion_steps=3", "--bench_sampler=ddim2",
+                 "--bench_modes=traced", "--bench_steps=2", f"--out={out}"])
+    try:
+        planner_compile.main([])
+    finally:
+        flags.FLAGS.unparse_flags()
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["checkpoint"], r["target_return"]) for r in rows] == list(planner_compile.CASES)
+    assert [r["compiles"] for r in rows] == [1, 0, 0]
+    assert all(r["first_call_s"] > 0 and r["repeat_s"] > 0 for r in rows)
