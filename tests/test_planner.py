@@ -72,8 +72,10 @@ def test_checkpoints_targets_and_guidance_share_one_compile(key, no_compilation_
     traces = []
     evaluate = make_evaluate(_counted(stack.as_param_policy(), traces), env, 2, max_steps=3,
                              backend="cpu")
-    inputs = [stack.planner_inputs(p, target, stack.controls(guidance_weight=w))
-              for p in params for target in (0.5, 0.9) for w in (1.2, 3.0)]
+    # Checkpoint A, then a new checkpoint B, a new target return, a new guidance weight.
+    cases = [(0, 0.5, 1.2), (1, 0.5, 1.2), (0, 0.9, 1.2), (0, 0.5, 3.0)]
+    inputs = [stack.planner_inputs(params[i], target, stack.controls(guidance_weight=w))
+              for i, target, w in cases]
     jax.block_until_ready(inputs)
     with CompileCount() as compiles:
         returns = [evaluate(key, x).returns for x in inputs]
@@ -327,6 +329,7 @@ def test_export_command_writes_the_artifacts(workdir, tmp_path):
     assert missing.returncode == 2 and "neither a work dir" in missing.stderr
 
 
+@pytest.mark.slow
 def test_planner_compile_benchmark_records_one_compile(tmp_path, no_compilation_cache):
     from absl import flags
 
