@@ -136,7 +136,10 @@ def test_every_documented_command_has_a_valid_config():
     for command in commands:
         tokens = command.split()
         subcommand = tokens[1]
-        assert subcommand in ("run", "train", "evaluate", "datagen"), command
+        assert subcommand in ("run", "train", "evaluate", "datagen", "sweep", "export"), command
+        if subcommand == "export":  # no experiment file: the checkpoint describes the stack
+            assert "--workdir" in command and "--out" in command, command
+            continue
         (spec,) = [tokens[i + 1] for i, t in enumerate(tokens) if t == "--config"]
         config = load_experiment_config(os.path.join(ROOT, spec))
         for token in tokens:
