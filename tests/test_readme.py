@@ -100,8 +100,8 @@ def test_readme_embedding_example_runs(tmp_path):
     dataset = tiny_dataset(cfg)
     fit(DecisionStack(cfg, dataset.normalizers), tiny_train_config(steps=2), dataset,
         jax.random.PRNGKey(0), str(tmp_path))
-    (example,) = [b for b in _blocks("python") if "stack.act" in b]
-    example = example.replace("workdirs/quickstart/checkpoints", str(tmp_path / "checkpoints"))
+    (example,) = [b for b in _blocks("python") if "load_planner(" in b]
+    example = example.replace('"workdirs/quickstart"', repr(str(tmp_path / "checkpoints")))
     namespace = {}
     exec(compile(example, "README.md", "exec"), namespace)
     assert namespace["actions"].shape == (16, cfg.act_dim)
