@@ -127,9 +127,9 @@ def test_cli_runs_a_baseline_and_reports_unregistered_methods(tmp_path):
     assert "normalised score" in again.stdout
     changed = _dstacks("train", *flags, "--config.method_config.learning_rate=0.1")
     assert changed.returncode == 2 and "different configuration" in changed.stderr
-    missing = _dstacks("run", f"--config={BASELINES}:dd,hopper-medium", f"--workdir={workdir}")
+    missing = _dstacks("run", f"--config={BASELINES}:nosuch,hopper-medium", f"--workdir={workdir}")
     assert missing.returncode == 2, missing.stderr[-2000:]
-    assert "method 'dd' is not registered" in missing.stderr
+    assert "method 'nosuch' is not registered" in missing.stderr
 
 
 def test_every_baseline_argument_parses_with_its_paper_recipe():
