@@ -225,6 +225,9 @@ def _validated_arrays(observations: Any, actions: Any, rewards: Any, terminals: 
     n = arrays["observations"].shape[0]
     if n == 0:
         raise _fail(source, "observations", "dataset has no steps")
+    for name in ("observations", "actions", "goals"):
+        if arrays[name] is not None and arrays[name].shape[1] == 0:
+            raise _fail(source, name, f"has no dimensions (shape {arrays[name].shape})")
     for name, arr in arrays.items():
         if arr is not None and arr.shape[0] != n:
             raise _fail(source, name,

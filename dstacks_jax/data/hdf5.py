@@ -12,13 +12,22 @@ read), actions [T, act], rewards, terminations, truncations [T] and an `infos` g
 store observations as a group (observation / achieved_goal / desired_goal): `observation` becomes
 observations and `desired_goal` goals. Our writer has no final next observation, so it repeats the
 last one in row T.
+
+Integrity. Our writers store every array with a Fletcher-32 checksum per chunk and the file's
+own structure in the HDF5 1.10 format, whose metadata blocks carry checksums too: a flipped bit
+anywhere in a file we wrote is then a read error, not a silently different number. The readers
+accept any D4RL / Minari file (checksummed or not) and turn every failure, including the HDF5
+library's own errors on a damaged file, into a `DatasetError` naming the file and the field.
+Before reading an array they check its declared type and size, so a file that claims, say,
+10^12 rows is refused instead of exhausting memory.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import h5py
 import numpy as np
@@ -28,6 +37,11 @@ from dstacks_jax.data.episodes import DatasetError, Episodes, _check_finite
 _D4RL_REQUIRED = ("observations", "actions", "rewards", "terminals")
 _JSON_ATTRS = "_json_attrs"
 MINARI_DATA_FILE = os.path.join("data", "main_data.hdf5")
+# HDF5 1.10 objects and superblock: their metadata carry checksums (readable by HDF5 >= 1.10).
+_LIBVER = ("v110", "latest")
+# What the HDF5 library (through h5py) and the JSON decoder raise on a damaged file.
+_READ_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError, IndexError,
+                OverflowError, AttributeError, MemoryError)
 
 
 def _fail(source: Any, field: str, problem: str) -> DatasetError:
@@ -51,33 +65,115 @@ def _write_attrs(obj: h5py.HLObject, metadata: Mapping) -> None:
     obj.attrs[_JSON_ATTRS] = json.dumps(encoded)
 
 
-def _read_attrs(obj: h5py.HLObject) -> dict:
-    encoded = set(json.loads(obj.attrs[_JSON_ATTRS])) if _JSON_ATTRS in obj.attrs else set()
+def _read_attrs(obj: h5py.HLObject, source: str = "<memory>") -> dict:
+    with _reading(source, f"attrs/{_JSON_ATTRS}"):
+        encoded = json.loads(obj.attrs[_JSON_ATTRS]) if _JSON_ATTRS in obj.attrs else []
+        if not (isinstance(encoded, list) and all(isinstance(k, str) for k in encoded)):
+            raise _fail(source, f"attrs/{_JSON_ATTRS}", "expected a JSON list of names")
+    with _reading(source, "attrs"):
+        keys = list(obj.attrs.keys())
     out = {}
-    for key, value in obj.attrs.items():
+    for key in keys:
         if key == _JSON_ATTRS:
             continue
-        if isinstance(value, bytes):
-            value = value.decode()
-        if key in encoded:
-            value = json.loads(value)
-        elif isinstance(value, np.generic):
-            value = value.item()
-        elif isinstance(value, np.ndarray):
-            value = value.tolist()
+        with _reading(source, f"attrs/{key}"):
+            value = obj.attrs[key]
+            if isinstance(value, bytes):
+                value = value.decode()
+            if key in encoded:
+                value = json.loads(value)
+            elif isinstance(value, np.generic):
+                value = value.item()
+            elif isinstance(value, np.ndarray):
+                value = value.tolist()
         out[key] = value
     return out
 
 
-def _dataset(group: h5py.Group, key: str, source: Any, field: str | None = None) -> np.ndarray:
-    """group[key] as an array; errors name `field` (default: key)."""
+@contextlib.contextmanager
+def _reading(source: Any, field: str) -> Iterator[None]:
+    """Turns the HDF5 library's (or the JSON decoder's) error on a damaged file into a
+    DatasetError naming the file and `field`."""
+    try:
+        yield
+    except DatasetError:
+        raise
+    except _READ_ERRORS as e:
+        problem = ("too large to read into memory" if isinstance(e, MemoryError) else
+                   f"cannot be read, the file is damaged ({type(e).__name__}: {e})")
+        raise _fail(source, field, problem) from None
+
+
+def _memory_bytes() -> int:
+    """This machine's physical memory (a bound on what a dataset may declare)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 40
+
+
+def _node(group: h5py.Group, key: str, source: Any, field: str | None = None) -> h5py.Dataset:
+    """group[key] as a dataset of numbers with at least one axis; errors name `field`."""
     field = key if field is None else field
-    if key not in group:
-        raise _fail(source, field, "missing")
-    node = group[key]
-    if not isinstance(node, h5py.Dataset):
-        raise _fail(source, field, f"expected an array, found a {type(node).__name__}")
-    return node[()]
+    with _reading(source, field):
+        if key not in group:
+            raise _fail(source, field, "missing")
+        node = group[key]
+        if not isinstance(node, h5py.Dataset):
+            raise _fail(source, field, f"expected an array, found a {type(node).__name__}")
+        if node.dtype.kind not in "biuf":
+            raise _fail(source, field, f"expected numbers, found dtype {node.dtype}")
+        if node.shape is None or len(node.shape) == 0:
+            raise _fail(source, field, f"expected an array with one row per step, found "
+                                       f"shape {node.shape}")
+        if node.size > 0 and node.id.get_storage_size() == 0:
+            raise _fail(source, field, f"declares shape {node.shape} but stores no data")
+    return node
+
+
+def _declared_bytes(node: h5py.Dataset) -> int:
+    return int(np.prod(node.shape, dtype=object)) * node.dtype.itemsize
+
+
+def _check_memory(nodes: Mapping[str, h5py.Dataset], source: Any) -> None:
+    """Refuses arrays whose declared sizes add up to more than this machine's memory."""
+    total = sum(_declared_bytes(n) for n in nodes.values())
+    memory = _memory_bytes()
+    if total > memory:
+        field = max(nodes, key=lambda k: _declared_bytes(nodes[k]))
+        raise _fail(source, field, f"declares shape {nodes[field].shape}: the arrays take "
+                                   f"{total / 2**30:.1f} GiB, more than this machine's "
+                                   f"{memory / 2**30:.1f} GiB of memory")
+
+
+def _read(node: h5py.Dataset, source: Any, field: str) -> np.ndarray:
+    with _reading(source, field):
+        return node[()]
+
+
+def _dataset(group: h5py.Group, key: str, source: Any, field: str | None = None,
+             budget: list[int] | None = None) -> np.ndarray:
+    """group[key] as an array; errors name `field` (default: key).
+
+    budget: [bytes left] shared by the arrays of one file; each read takes its declared size
+    from it, so that many arrays together cannot exceed the machine's memory either.
+    """
+    field = key if field is None else field
+    node = _node(group, key, source, field)
+    if budget is not None:
+        budget[0] -= _declared_bytes(node)
+        if budget[0] < 0:
+            raise _fail(source, field, f"declares shape {node.shape}: with the arrays before it "
+                                       f"the file takes more than this machine's "
+                                       f"{_memory_bytes() / 2**30:.1f} GiB of memory")
+    else:
+        _check_memory({field: node}, source)
+    return _read(node, source, field)
+
+
+def _create(group: h5py.Group, name: str, data: np.ndarray) -> None:
+    """A chunked dataset with a Fletcher-32 checksum per chunk."""
+    group.create_dataset(name, data=data, chunks=True, fletcher32=True)
 
 
 # ------------------------------------------------------------------------------------------ D4RL
@@ -93,59 +189,98 @@ def write_d4rl_hdf5(path: str | os.PathLike, episodes: Episodes,
     last = episodes.episode_starts[:-1] + episodes.episode_lengths[:-1] - 1
     unfinished = last[~(episodes.terminals[last] | timeouts[last])]
     timeouts[unfinished] = True
-    with h5py.File(path, "w") as f:
-        f.create_dataset("observations", data=episodes.observations)
-        f.create_dataset("actions", data=episodes.actions)
-        f.create_dataset("rewards", data=episodes.rewards)
-        f.create_dataset("terminals", data=episodes.terminals)
-        f.create_dataset("timeouts", data=timeouts)
+    with h5py.File(path, "w", libver=_LIBVER) as f:
+        _create(f, "observations", episodes.observations)
+        _create(f, "actions", episodes.actions)
+        _create(f, "rewards", episodes.rewards)
+        _create(f, "terminals", episodes.terminals)
+        _create(f, "timeouts", timeouts)
         if episodes.goals is not None:
-            f.create_dataset("infos/goal", data=episodes.goals)
+            _create(f, "infos/goal", episodes.goals)
         _write_attrs(f, _merged_metadata(episodes, metadata))
 
 
-def write_d4rl_hdf5_atomic(path: str | os.PathLike, episodes: Episodes) -> None:
-    """write_d4rl_hdf5 through a temporary file renamed into place, so a crash never leaves a
-    partial file for a later lookup to find."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+def write_d4rl_hdf5_atomic(path: str | os.PathLike, episodes: Episodes,
+                           metadata: Mapping | None = None) -> None:
+    """write_d4rl_hdf5 to a temporary file in the same folder, flushed to disk, then renamed
+    into place: a crash or kill at any point leaves either no file at `path` or the complete
+    one, never a partial file that a later lookup would take as the dataset."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
     partial = f"{path}.partial-{os.getpid()}"
     try:
-        write_d4rl_hdf5(partial, episodes)
+        write_d4rl_hdf5(partial, episodes, metadata)
+        _fsync_file(partial)
         os.replace(partial, path)
+        _fsync_file(directory)  # the rename itself survives a power loss
     finally:
         if os.path.exists(partial):
             os.remove(partial)
 
 
+def _fsync_file(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _open(path: str | os.PathLike) -> h5py.File:
     if not os.path.exists(path):
         raise DatasetError(f"{path}: no such file")
+    if not os.path.isfile(path):
+        raise DatasetError(f"{path}: not a file")
     try:
         return h5py.File(path, "r")
-    except OSError as e:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({e})") from e
+    except _READ_ERRORS as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({type(e).__name__}: {e})") from None
+
+
+@contextlib.contextmanager
+def _opened(path: str | os.PathLike) -> Iterator[h5py.File]:
+    """_open as a context; closing a damaged file can fail too, and names the file."""
+    f = _open(path)
+    try:
+        yield f
+    finally:
+        with _reading(os.fspath(path), "<file>"):
+            f.close()
 
 
 def read_d4rl_hdf5(path: str | os.PathLike) -> Episodes:
     """Reads a D4RL-layout file (real D4RL files included) into `Episodes`."""
     source = os.fspath(path)
-    with _open(path) as f:
-        if len(f.keys()) == 0:
+    with _opened(path) as f:
+        with _reading(source, "<root group>"):
+            empty = len(f.keys()) == 0
+            has = {key: key in f for key in ("timeouts", "infos/goal", "infos/qpos", "infos/qvel")}
+        if empty:
             raise DatasetError(f"{source}: empty file (no datasets; expected "
                                f"{', '.join(_D4RL_REQUIRED)}, timeouts)")
-        arrays = {key: _dataset(f, key, source) for key in _D4RL_REQUIRED}
-        n = len(arrays["rewards"])
-        # Old D4RL files have no timeouts: every episode end is then a terminal.
-        timeouts = _dataset(f, "timeouts", source) if "timeouts" in f else np.zeros(n, bool)
-        goals = _dataset(f, "infos/goal", source) if "infos/goal" in f else None
+        # Shapes and sizes are checked from the declarations before any array is read.
+        nodes = {key: _node(f, key, source) for key in _D4RL_REQUIRED}
+        for key in ("timeouts", "infos/goal"):
+            if has[key]:
+                nodes[key] = _node(f, key, source)
+        n = nodes["observations"].shape[0]
         for extra in ("infos/qpos", "infos/qvel"):
-            if extra in f and len(f[extra]) != len(arrays["observations"]):
-                raise _fail(source, extra, f"has {len(f[extra])} steps but 'observations' has "
-                                           f"{len(arrays['observations'])}")
-        metadata = _read_attrs(f)
+            if has[extra]:
+                steps = _node(f, extra, source).shape[0]
+                if steps != n:
+                    raise _fail(source, extra, f"has {steps} steps but 'observations' has {n}")
+        for key, node in nodes.items():
+            if node.shape[0] != n:
+                raise _fail(source, key, f"has {node.shape[0]} steps but 'observations' has {n}")
+        _check_memory(nodes, source)
+        arrays = {key: _read(node, source, key) for key, node in nodes.items()}
+        metadata = _read_attrs(f, source)
+    # Old D4RL files have no timeouts: every episode end is then a terminal.
+    timeouts = arrays["timeouts"] if "timeouts" in arrays else np.zeros(n, bool)
     return Episodes.from_flat(arrays["observations"], arrays["actions"], arrays["rewards"],
-                              arrays["terminals"], timeouts, goals=goals, metadata=metadata,
-                              source=source)
+                              arrays["terminals"], timeouts, goals=arrays.get("infos/goal"),
+                              metadata=metadata, source=source)
 
 
 # ---------------------------------------------------------------------------------------- Minari
@@ -159,7 +294,7 @@ def write_minari(directory: str | os.PathLike, episodes: Episodes,
     os.makedirs(os.path.join(directory, "data"), exist_ok=True)
     with open(os.path.join(directory, "metadata.json"), "w") as fh:
         json.dump(meta, fh, indent=2, sort_keys=True)
-    with h5py.File(os.path.join(directory, MINARI_DATA_FILE), "w") as f:
+    with h5py.File(os.path.join(directory, MINARI_DATA_FILE), "w", libver=_LIBVER) as f:
         for i in range(episodes.num_episodes):
             _write_minari_episode(f.create_group(f"episode_{i}"), episodes.episode(i), i)
         f.attrs["total_episodes"] = episodes.num_episodes
@@ -174,29 +309,49 @@ def _with_final_row(x: np.ndarray) -> np.ndarray:
 def _write_minari_episode(group: h5py.Group, ep: Mapping[str, np.ndarray], i: int) -> None:
     if "goals" in ep:
         obs = group.create_group("observations")
-        obs.create_dataset("observation", data=_with_final_row(ep["observations"]))
-        obs.create_dataset("desired_goal", data=_with_final_row(ep["goals"]))
+        _create(obs, "observation", _with_final_row(ep["observations"]))
+        _create(obs, "desired_goal", _with_final_row(ep["goals"]))
     else:
-        group.create_dataset("observations", data=_with_final_row(ep["observations"]))
-    group.create_dataset("actions", data=ep["actions"])
-    group.create_dataset("rewards", data=ep["rewards"])
-    group.create_dataset("terminations", data=ep["terminals"])
-    group.create_dataset("truncations", data=ep["timeouts"])
+        _create(group, "observations", _with_final_row(ep["observations"]))
+    _create(group, "actions", ep["actions"])
+    _create(group, "rewards", ep["rewards"])
+    _create(group, "terminations", ep["terminals"])
+    _create(group, "truncations", ep["timeouts"])
     group.create_group("infos")
     group.attrs["id"] = i
     group.attrs["total_steps"] = len(ep["rewards"])
 
 
-def _minari_metadata(directory: str) -> dict | None:
+def _minari_metadata(directory: str) -> tuple[str, dict] | None:
+    """(path, contents) of the folder's metadata.json, if it has one."""
     for candidate in ("metadata.json", os.path.join("data", "metadata.json")):
         p = os.path.join(directory, candidate)
         if os.path.isfile(p):
             try:
-                with open(p) as fh:
-                    return json.load(fh)
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                raise DatasetError(f"{p}: not valid JSON ({e})") from e
+                with open(p, encoding="utf-8") as fh:
+                    meta = json.load(fh)
+            except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
+                raise DatasetError(f"{p}: not valid JSON ({type(e).__name__}: {e})") from None
+            except OSError as e:
+                raise DatasetError(f"{p}: cannot be read ({e})") from None
+            if not isinstance(meta, dict):
+                raise DatasetError(f"{p}: expected a JSON object, found a {type(meta).__name__}")
+            return p, meta
     return None
+
+
+def _check_minari_totals(meta_path: str, meta: dict, episodes: int, steps: int,
+                         data_path: str) -> None:
+    """metadata.json's total_episodes / total_steps, when present, must be what the data hold."""
+    for field, actual, what in (("total_episodes", episodes, "episodes"),
+                                ("total_steps", steps, "steps")):
+        if field not in meta:
+            continue
+        claimed = meta[field]
+        if isinstance(claimed, bool) or not isinstance(claimed, int):
+            raise _fail(meta_path, field, f"expected an integer, found {claimed!r}")
+        if claimed != actual:
+            raise _fail(meta_path, field, f"says {claimed} but {data_path} holds {actual} {what}")
 
 
 def _per_step(rows: np.ndarray, steps: int, source: str, field: str) -> np.ndarray:
@@ -211,32 +366,38 @@ def _per_step(rows: np.ndarray, steps: int, source: str, field: str) -> np.ndarr
                                "actions")
 
 
-def _read_minari_episode(group: h5py.Group, name: str, source: str) -> dict[str, np.ndarray]:
+def _read_minari_episode(group: h5py.Group, name: str, source: str,
+                         budget: list[int]) -> dict[str, np.ndarray]:
     """One `episode_{i}` group -> per-step arrays; errors name the file and `episode_i/field`."""
-    actions = _dataset(group, "actions", source, f"{name}/actions")
+    actions = _dataset(group, "actions", source, f"{name}/actions", budget)
     steps = len(actions)
     if steps == 0:
         raise _fail(source, f"{name}/actions", "episode has no steps")
     ep: dict[str, np.ndarray] = {"actions": actions.reshape(steps, -1)}
     for ours, theirs in (("rewards", "rewards"), ("terminals", "terminations"),
                          ("timeouts", "truncations")):
-        arr = np.asarray(_dataset(group, theirs, source, f"{name}/{theirs}")).reshape(-1)
+        arr = np.asarray(_dataset(group, theirs, source, f"{name}/{theirs}", budget)).reshape(-1)
         if len(arr) != steps:
             raise _fail(source, f"{name}/{theirs}", f"has {len(arr)} steps but actions has {steps}")
         ep[ours] = arr
-    if "observations" not in group:
-        raise _fail(source, f"{name}/observations", "missing")
-    node = group["observations"]
-    if isinstance(node, h5py.Group):
+    with _reading(source, f"{name}/observations"):
+        if "observations" not in group:
+            raise _fail(source, f"{name}/observations", "missing")
+        is_group = isinstance(group["observations"], h5py.Group)
+        has_goal = is_group and "desired_goal" in group["observations"]
+    if is_group:
+        node = group["observations"]
         field = f"{name}/observations/observation"
-        ep["observations"] = _per_step(_dataset(node, "observation", source, field), steps,
-                                       source, field)
-        if "desired_goal" in node:
+        ep["observations"] = _per_step(_dataset(node, "observation", source, field, budget),
+                                       steps, source, field)
+        if has_goal:
             field = f"{name}/observations/desired_goal"
-            ep["goals"] = _per_step(_dataset(node, "desired_goal", source, field), steps, source,
-                                    field)
+            ep["goals"] = _per_step(_dataset(node, "desired_goal", source, field, budget), steps,
+                                    source, field)
     else:
-        ep["observations"] = _per_step(node[()], steps, source, f"{name}/observations")
+        field = f"{name}/observations"
+        ep["observations"] = _per_step(_dataset(group, "observations", source, field, budget),
+                                       steps, source, field)
     for key in ("observations", "actions", "rewards", "goals"):
         if key in ep:
             arr = np.asarray(ep[key], np.float32)
@@ -251,18 +412,30 @@ def read_minari(directory: str | os.PathLike) -> Episodes:
     if not os.path.isfile(data_path):
         raise DatasetError(f"{data_path}: no such file (expected a Minari folder with "
                            f"{MINARI_DATA_FILE})")
-    metadata = _minari_metadata(directory)
-    with _open(data_path) as f:
-        names = [k for k in f.keys() if k.startswith("episode_")]
+    found = _minari_metadata(directory)
+    with _opened(data_path) as f:
+        with _reading(data_path, "<root group>"):
+            names = [k for k in f.keys() if k.startswith("episode_")]
         if not names:
             raise DatasetError(f"{data_path}: empty file (no 'episode_*' groups)")
         try:
             names.sort(key=lambda k: int(k[len("episode_"):]))
         except ValueError as e:
-            raise DatasetError(f"{data_path}: bad episode group name ({e})") from e
-        eps = [_read_minari_episode(f[name], name, data_path) for name in names]
-        if metadata is None:  # Minari <= 0.4 kept metadata in the file's attributes
-            metadata = _read_attrs(f)
+            raise DatasetError(f"{data_path}: bad episode group name ({e})") from None
+        budget = [_memory_bytes()]
+        eps = []
+        for name in names:
+            with _reading(data_path, name):
+                group = f[name]
+            if not isinstance(group, h5py.Group):
+                raise _fail(data_path, name, f"expected an episode group, found a "
+                                             f"{type(group).__name__}")
+            eps.append(_read_minari_episode(group, name, data_path, budget))
+        # Minari <= 0.4 kept metadata in the file's attributes
+        metadata = found[1] if found is not None else _read_attrs(f, data_path)
+    if found is not None:
+        _check_minari_totals(found[0], found[1], len(eps),
+                             sum(len(ep["rewards"]) for ep in eps), data_path)
     return Episodes.from_episodes(eps, metadata=metadata, source=data_path)
 
 
