@@ -31,7 +31,7 @@ from etils import epath
 from jax.flatten_util import ravel_pytree
 
 import dstacks_jax
-from dstacks_jax.configs import ConfigError, StackConfig, TrainConfig, from_dict, to_dict
+from dstacks_jax.configs import StackConfig, TrainConfig, from_dict, to_dict
 from dstacks_jax.data.normalizers import (DataNormalizers, data_normalizers_from_dict,
                                           data_normalizers_to_dict)
 from dstacks_jax.stack import DecisionStack
@@ -251,8 +251,10 @@ class _meta_errors:
     def __exit__(self, kind, error, traceback):
         if error is None or isinstance(error, CheckpointError):
             return False
-        if isinstance(error, (ConfigError, KeyError, TypeError, ValueError, AttributeError,
-                              IndexError, OverflowError)):
+        # Everything in the block is derived from meta's values, so any exception there
+        # (ConfigError, KeyError, TypeError, or a shape error while tracing the stack's init)
+        # means meta describes no stack that can be built.
+        if isinstance(error, Exception):
             raise CheckpointError(f"{self.source}: field '{self.field}': checkpoint meta is "
                                   f"invalid ({type(error).__name__}: {_short(error)})") from None
         return False

@@ -25,7 +25,9 @@ def _fail(source: str, field: str, problem: str) -> DatasetError:
 def _as_array(x: Any, dtype: Any, source: str, field: str, rank: int) -> np.ndarray:
     """Converts `x` to `dtype` and checks its rank; [N, 1] is accepted for rank-1 fields."""
     try:
-        arr = np.asarray(x, dtype=dtype)
+        # A value beyond float32's range becomes inf here, which the finiteness check reports.
+        with np.errstate(over="ignore"):
+            arr = np.asarray(x, dtype=dtype)
     except (TypeError, ValueError) as e:
         raise _fail(source, field, f"cannot convert to {np.dtype(dtype).name}: {e}") from e
     if rank == 1 and arr.ndim == 2 and arr.shape[1] == 1:
