@@ -59,7 +59,7 @@ def fit(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, key: j
             state, metrics = step_fn(state, data)
             step = int(state.step)
             if step % cfg.log_every == 0 or step >= cfg.steps:
-                check_finite(state)
+                check_finite(state, metrics)
                 now = time.perf_counter()
                 record = {"step": step, "steps_per_second": (step - last_step) / (now - last_time),
                           "elapsed_s": now - start_time,  # wall time of this fit call so far
@@ -77,7 +77,7 @@ def fit(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, key: j
                     on_log(record)
                 last_time, last_step = now, step
             if step % cfg.checkpoint_every == 0 or step >= cfg.steps:
-                check_finite(state)
+                check_finite(state, metrics)
                 save_checkpoint(checkpoint_dir, state, stack, cfg)
     finally:
         bar.close()

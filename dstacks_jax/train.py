@@ -41,6 +41,10 @@ class TrainingError(RuntimeError):
     """Training cannot continue (a module diverged, devices do not fit the batch...)."""
 
 
+class NonFiniteError(TrainingError):
+    """A module's loss, gradient or parameters became NaN or infinite."""
+
+
 @struct.dataclass
 class ModuleState:
     params: Any
@@ -305,11 +309,26 @@ def data_mesh(devices: list | None = None) -> Mesh:
     return Mesh(np.asarray(devices or jax.devices()), ("data",))
 
 
-def check_finite(state: TrainState) -> None:
-    """Raises TrainingError naming the module and step of the first non-finite update."""
+def check_finite(state: TrainState, metrics: dict | None = None) -> None:
+    """Raises NonFiniteError naming the module, the step of its first non-finite update and
+    its latest loss (from `metrics`, {role: {"loss": ...}}), or a module whose parameters or
+    EMA copies hold a non-finite value (an update that overflowed)."""
     for role, module_state in state.modules.items():
         bad = int(module_state.first_nonfinite_step)
+        loss = None if metrics is None or role not in metrics else float(metrics[role]["loss"])
+        latest = "" if loss is None else f" (latest loss, after {int(state.step)} steps: {loss})"
         if bad >= 0:
-            raise TrainingError(
-                f"module '{role}' produced a non-finite loss or gradient at step {bad}; its update "
-                f"was skipped. Check the dataset for NaN/inf values or lower the learning rate.")
+            raise NonFiniteError(
+                f"module '{role}' produced a non-finite loss or gradient at step {bad}{latest}; "
+                f"its update was skipped and training stopped before saving. Check the dataset "
+                f"for NaN/inf values or lower the learning rate.")
+        for name, tree in (("parameters", module_state.params),
+                           ("EMA parameters", module_state.ema_params)):
+            # One host sync per tree: the per-leaf reductions are dispatched, then combined.
+            finite = jax.tree_util.tree_reduce(
+                jnp.logical_and, jax.tree_util.tree_map(lambda x: jnp.isfinite(x).all(), tree),
+                jnp.bool_(True))
+            if not bool(finite):
+                raise NonFiniteError(
+                    f"module '{role}' has non-finite {name} after {int(state.step)} steps{latest}; "
+                    f"training stopped before saving. Lower the learning rate.")
