@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import zlib
 from typing import Any
 
@@ -224,6 +225,12 @@ def _short(error: BaseException) -> str:
     return text if len(text) <= _MAX_CAUSE else text[:_MAX_CAUSE] + "..."
 
 
+def _named_array(error: BaseException) -> str:
+    """" (array 'NAME')" when a storage error says which array it was reading, else ""."""
+    found = re.search(r'Error reading "([^"/]+)/', str(error))
+    return f" (array '{found.group(1)}')" if found else ""
+
+
 def _restore_item(directory: str, step: int, item: str, args: Any) -> Any:
     """One item of a checkpoint step; any failure to read it is a CheckpointError naming it."""
     manager = _manager(directory)
@@ -233,7 +240,7 @@ def _restore_item(directory: str, step: int, item: str, args: Any) -> Any:
         raise
     except Exception as e:  # the storage stack raises many types (ValueError, OSError, ...)
         raise CheckpointError(f"{_item_path(directory, step, item)}: checkpoint is corrupt or "
-                              f"incomplete: {_short(e)}") from None
+                              f"incomplete{_named_array(e)}: {_short(e)}") from None
     finally:
         manager.close()
 
@@ -272,8 +279,8 @@ def _check_structure(directory: str, step: int, stored: Any) -> None:
         found = {_leaf_name(p): (tuple(m.shape), np.dtype(m.dtype))
                  for p, m in jax.tree_util.tree_flatten_with_path(tree)[0]}
     except Exception as e:  # as in _restore_item: any failure to read means a damaged item
-        raise CheckpointError(f"{source}: checkpoint is corrupt or incomplete: cannot read its "
-                              f"array metadata: {_short(e)}") from None
+        raise CheckpointError(f"{source}: checkpoint is corrupt or incomplete{_named_array(e)}: "
+                              f"cannot read its array metadata: {_short(e)}") from None
     finally:
         handler.close()
     want = {}

@@ -3,7 +3,11 @@ and `dstacks export --workdir DIR --out DIR`.
 
 Thin on purpose: parse flags (absl + ml_collections config_flags, config locked so unknown keys
 fail), read them once into `Options`, call the command's function from `COMMANDS` (one library
-call each), turn user errors into a message and exit code 2.
+call each), turn user errors into a message and an exit code.
+
+Exit codes: 0 success; 2 a user error (bad flags or config, a missing, malformed or corrupt
+dataset or checkpoint, a run that cannot resume); 3 training stopped because a module's loss,
+gradient or parameters became NaN or infinite (the checkpoints written before are kept).
 """
 
 from __future__ import annotations
@@ -22,9 +26,11 @@ from ml_collections import config_flags
 from dstacks_jax.checkpoints import CheckpointError
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.data.episodes import DatasetError
+from dstacks_jax.train import NonFiniteError, TrainingError
 
-USER_ERRORS = (ConfigError, DatasetError, CheckpointError, FileNotFoundError)
+USER_ERRORS = (ConfigError, DatasetError, CheckpointError, FileNotFoundError, TrainingError)
 USAGE_EXIT = 2
+NON_FINITE_EXIT = 3
 MODULE_ROLES = ("observation", "reward", "action")
 
 
@@ -98,6 +104,20 @@ def _usage() -> str:
 def _fail(message: str) -> None:
     print(f"dstacks: error: {message}", file=sys.stderr)
     sys.exit(USAGE_EXIT)
+
+
+def _abort(message: str, code: int) -> None:
+    """Prints the error and ends the process at once, without interpreter shutdown.
+
+    A checkpoint restore that failed on one array leaves the storage library's other reads in
+    flight; when they finish they call back into orbax's closed event loop, and each prints a
+    traceback ("Event loop is closed") after our message. Nothing else needs shutdown on this
+    path (checkpoint saves and metric files are complete when an error propagates here).
+    """
+    print(f"dstacks: error: {message}", file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _parse_flags(argv: list[str]) -> list[str]:
@@ -326,8 +346,10 @@ def _dispatch(argv: list[str], command: str) -> None:
     options = _read_options(flags.FLAGS)
     try:
         COMMANDS[command].run(options)
+    except NonFiniteError as e:
+        _abort(str(e), NON_FINITE_EXIT)
     except USER_ERRORS as e:
-        _fail(str(e))
+        _abort(str(e), USAGE_EXIT)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -325,7 +325,7 @@ def test_malformed_minari_fields(minari_original, workspace, episode, field, kin
         base = group[field][()]
         del group[field]
         _write_field(group, field, kind, base)
-    optional = field == "observations/desired_goal" and kind == "missing"
+    # (A desired_goal missing from one episode only is an error: goals in some episodes only.)
     flags_as_numbers = field in ("terminations", "truncations") and kind == "nan"
     # Observations may hold T+1 or T rows: "shorter" (5 fewer) and "longer" (3 more) fit neither.
     with watchdog():
@@ -334,14 +334,13 @@ def test_malformed_minari_fields(minari_original, workspace, episode, field, kin
         except DatasetError as e:
             message = str(e)
             assert path in message
-            assert not (kind in ("float64", "int") or optional), message
+            assert kind not in ("float64", "int"), message
             # Per-episode checks name episode_i/field; those on the packed arrays the field.
             assert f"episode_{episode}/" in message or any(
                 f"'{n}'" in message for n in ("observations", "actions", "goals")), message
             record("minari-fields", kind, "DatasetError")
             return
-    assert kind in ("float64", "int") or optional or flags_as_numbers, \
-        f"{field}/{kind} was accepted"
+    assert kind in ("float64", "int") or flags_as_numbers, f"{field}/{kind} was accepted"
     assert _valid(result)
     record("minari-fields", kind, "read (allowed)")
 
