@@ -87,7 +87,8 @@ def main(argv) -> None:
                                                     act_dim=2))
     base = [f"--config={QUICKSTART}", f"--workdir={workdir}", f"--config.data.path={dataset}",
             *TINY]
-    record = {"command": " ".join(sys.argv), "versions": _versions(), "machine": _machine(),
+    record = {"command": " ".join(sys.argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+              "versions": _versions(), "machine": _machine(),
               "what": "peak RSS of one `dstacks evaluate` process (getrusage of the child): "
                       "import, checkpoint load, compilation and the batched rollout",
               "max_steps": FLAGS.max_steps, "runs": []}

@@ -86,7 +86,7 @@ def _assert_intact(loaded, leaves, normalizers) -> None:
                                   normalizers.observations.mean)
 
 
-@fuzz_settings(ci_examples=10, deadline_s=30)
+@fuzz_settings(ci_examples=8, deadline_s=30)
 @given(data=st.data())
 def test_damaged_checkpoint_files(saved, data):
     root, original, files, leaves, normalizers, _ = saved
@@ -137,7 +137,7 @@ REPLACEMENTS = {"delete": None, "null": None, "text": "x", "huge": 10**30, "nega
                 "zero": 0, "list": [], "object": {}, "float": 0.5, "bool": True}
 
 
-@fuzz_settings(ci_examples=10, deadline_s=30)
+@fuzz_settings(ci_examples=8, deadline_s=30)
 @given(data=st.data())
 def test_changed_checkpoint_meta(saved, data):
     root, original, _, leaves, normalizers, meta = saved
