@@ -95,10 +95,11 @@ def flat_arrays(tmp_path_factory):
 def test_killed_dataset_write_leaves_no_partial_file(tmp_path, flat_arrays):
     npz, arrays = flat_arrays
     rng = random.Random(0)
-    # Time one full write first, so the kills land before, during and after it.
+    # Time one full write first (from "ready", after the imports), so the kills land before,
+    # during and after it.
     target = str(tmp_path / "timed.hdf5")
-    start = time.perf_counter()
     proc = _spawn(DATASET_WRITER, target, str(ROWS), npz)
+    start = time.perf_counter()
     assert proc.communicate(timeout=300)[0].strip() == "done"
     full = time.perf_counter() - start
     outcomes = {"absent": 0, "complete": 0}
@@ -117,6 +118,8 @@ def test_killed_dataset_write_leaves_no_partial_file(tmp_path, flat_arrays):
         np.testing.assert_array_equal(episodes.timeouts, arrays["t"])
         outcomes["complete"] += 1
     assert sum(outcomes.values()) == kills
+    if KILLS:  # a longer run must have hit writes in progress, not only finished ones
+        assert outcomes["absent"] > 0 and outcomes["complete"] > 0, outcomes
     for outcome, n in outcomes.items():
         for _ in range(n):
             record("kill-dataset-write", f"delay in [0, {1.2 * full:.2f}] s", outcome)
