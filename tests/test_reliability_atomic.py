@@ -100,8 +100,9 @@ def test_killed_dataset_write_leaves_no_partial_file(tmp_path, flat_arrays):
     target = str(tmp_path / "timed.hdf5")
     proc = _spawn(DATASET_WRITER, target, str(ROWS), npz)
     start = time.perf_counter()
-    assert proc.communicate(timeout=300)[0].strip() == "done"
-    full = time.perf_counter() - start
+    assert proc.stdout.readline().strip() == "done"
+    full = time.perf_counter() - start  # the write alone, not the interpreter's shutdown
+    proc.communicate(timeout=300)
     outcomes = {"absent": 0, "complete": 0}
     kills = KILLS or 4
     for case in range(kills):
