@@ -127,6 +127,7 @@ def test_killed_dataset_write_leaves_no_partial_file(tmp_path, flat_arrays):
     write_report()
 
 
+@pytest.mark.slow
 def test_killed_checkpoint_series_leaves_a_complete_latest_step(tmp_path):
     rng = random.Random(1)
     seen_absent = seen_complete = 0
