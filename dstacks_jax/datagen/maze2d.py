@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dstacks_jax.data.episodes import Episodes
-from dstacks_jax.data.hdf5 import write_d4rl_hdf5
+from dstacks_jax.data.hdf5 import write_d4rl_hdf5_atomic
 from dstacks_jax.datagen.maze2d_settings import Maze2DGenConfig, as_maze2d_config
 from dstacks_jax.envs import make
 from dstacks_jax.envs.maze2d import MAZE_LAYOUTS, maze_reward, parse_layout
@@ -338,7 +338,8 @@ def generate_maze2d(config: Maze2DGenConfig | Mapping | Any,
 
 def write_maze2d(config: Maze2DGenConfig | Mapping | Any, path: str,
                  progress: Progress | None = None) -> Episodes:
-    """Generates (see generate_maze2d) and writes a D4RL-layout HDF5 file at `path`."""
+    """Generates (see generate_maze2d) and writes a D4RL-layout HDF5 file at `path` (atomically:
+    a crash leaves no partial file there)."""
     episodes = generate_maze2d(config, progress=progress)
-    write_d4rl_hdf5(path, episodes)
+    write_d4rl_hdf5_atomic(path, episodes)
     return episodes
