@@ -119,7 +119,40 @@ def test_canonical_env_names_and_errors():
     assert canonical_env_name("walker2d-expert-v2") == "walker2d"
     assert canonical_env_name("maze2d-large-v1") == "maze2d-large"
     assert canonical_env_name("Hopper-v5") == "hopper"
+    assert canonical_env_name("maze2d-umaze-dense-v1") == "maze2d-umaze-dense"
     with pytest.raises(ValueError, match="known"):
         normalized_score("ant-medium-v2", 1.0)
-    with pytest.raises(ValueError, match="maze2d-umaze-dense"):
-        normalized_score("maze2d-umaze-dense-v1", 1.0)
+
+
+@pytest.mark.parametrize("maze, low, high", [
+    ("umaze", 68.537689, 193.66285642381482),
+    ("medium", 44.264742, 297.4552547777125),
+    ("large", 30.569041, 303.4857382709002)])
+def test_dense_maze_is_scored_with_the_dense_references(maze, low, high):
+    """D4RL's -dense tasks have their own (random, expert) returns: a dense env must not be
+    scored against the sparse task's."""
+    dense = make(f"maze2d-{maze}", reward="dense", physics="cpu")
+    sparse = make(f"maze2d-{maze}", physics="cpu")
+    assert dense.name == f"maze2d-{maze}-dense" and sparse.name == f"maze2d-{maze}"
+    # Through the wrappers too (the compositional variants wrap the dense maze).
+    wrapped = make(f"maze2d-{maze}", reward="dense", action_transform="rotate30",
+                   multi_goal=True, physics="cpu")
+    assert wrapped.name == dense.name
+    returns = np.array([low, high, (low + high) / 2])
+    np.testing.assert_allclose(normalized_score(dense.name, returns), [0.0, 100.0, 50.0],
+                               atol=1e-9)
+    sparse_low, sparse_high = REFERENCE_RETURNS[f"maze2d-{maze}"]
+    assert (sparse_low, sparse_high) != (low, high)
+    assert normalized_score(sparse.name, low) != pytest.approx(0.0)
+
+
+def test_evaluation_of_a_dense_maze_reports_dense_scores():
+    from dstacks_jax.envs import Policy, evaluate
+
+    still = Policy(init=lambda obs, goal, key: (), act=lambda s, obs, goal, key, r: (jnp.zeros(2), s))
+    env = make("maze2d-umaze", reward="dense")
+    result = evaluate(still, env, 2, jax.random.PRNGKey(0), max_steps=5, backend="cpu")
+    low, high = 68.537689, 193.66285642381482
+    assert np.all(result.returns > 0)  # exp(-distance) every step
+    np.testing.assert_allclose(result.scores, 100 * (result.returns - low) / (high - low),
+                               rtol=1e-6)

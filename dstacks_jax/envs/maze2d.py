@@ -7,7 +7,8 @@ noise, with velocity N(0, 0.1^2). Each step clips the action to [-1, 1] and the
 velocity to [-5, 5] (as D4RL), then takes one 0.01 s physics step.
 
 Rewards: "sparse" = 1 if ||xy - goal|| <= 0.5 else 0 (D4RL's v1 tasks, whose
-normalised scores use it); "dense" = exp(-||xy - goal||). Episodes never terminate;
+normalised scores use it); "dense" = exp(-||xy - goal||) (D4RL's -dense tasks: the env is
+named "maze2d-<maze>-dense" and scored with their reference returns). Episodes never terminate;
 evaluation stops at `episode_length` (300 / 600 / 800).
 """
 
@@ -116,7 +117,9 @@ class Maze2D(MujocoEnv):
         if reward not in REWARD_TYPES:
             raise ValueError(f"reward must be one of {REWARD_TYPES}, got {reward!r}")
         self.maze = maze
-        self.name = f"maze2d-{maze}"
+        # The name selects the D4RL reference returns of the normalised score: a dense maze is
+        # scored against D4RL's "-dense" task, not the sparse one.
+        self.name = f"maze2d-{maze}" + ("-dense" if reward == "dense" else "")
         self.episode_length = EPISODE_LENGTHS[maze]
         self.reward_type = reward
         self.multi_goal = bool(multi_goal)
