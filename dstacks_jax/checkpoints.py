@@ -103,6 +103,17 @@ def latest_step(directory: str) -> int | None:
         manager.close()
 
 
+def delete_steps_after(directory: str, step: int) -> list[int]:
+    """Removes the checkpoints of `directory` after `step` (a run resumed from `step` redoes
+    them); returns the removed steps."""
+    manager = _manager(directory, max_to_keep=None)
+    removed = [s for s in manager.all_steps() if s > step]
+    for s in removed:
+        manager.delete(s)
+    manager.close()
+    return removed
+
+
 def read_meta(directory: str, step: int | None = None) -> tuple[int, dict]:
     """(step, meta) of the checkpoint at `step` (default: latest), its meta checksum verified."""
     step = _resolve_step(directory, step)

@@ -5,6 +5,9 @@ On resume, metrics.jsonl drops the records after the checkpoint step (they are r
 TensorBoard writer opens a NEW event file that starts with a SessionLog START at the first step
 it will log: TensorBoard then hides the events of earlier files from that step on (steps a
 crashed run logged but never checkpointed), so each step shows the value of the run that kept it.
+
+`fit_seeds` trains several seeds in one program and writes each seed's work directory as `fit`
+writes one.
 """
 
 from __future__ import annotations
@@ -12,19 +15,22 @@ from __future__ import annotations
 import json
 import os
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 import jax
 import numpy as np
 
-from dstacks_jax.checkpoints import latest_step, load_checkpoint, save_checkpoint
-from dstacks_jax.configs import TrainConfig, to_dict, validate_train
+from dstacks_jax.checkpoints import (delete_steps_after, latest_step, load_checkpoint,
+                                    save_checkpoint)
+from dstacks_jax.configs import ConfigError, TrainConfig, to_dict, validate_train
 from dstacks_jax.data.windows import WindowedDataset
 from dstacks_jax.monitoring.progress import Progress
 from dstacks_jax.monitoring.tensorboard import SummaryWriter
 from dstacks_jax.stack import DecisionStack
-from dstacks_jax.train import (TrainingError, TrainState, check_finite, data_mesh,
-                               init_train_state, make_module_parallel_step, make_train_step)
+from dstacks_jax.train import (TrainingError, TrainState, check_finite, check_finite_seeds,
+                               data_mesh, init_seed_states, init_train_state,
+                               make_module_parallel_step, make_train_step, seed_state,
+                               stack_seed_states)
 
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
@@ -164,3 +170,112 @@ def _truncate_jsonl(path: str, last_step: int) -> None:
         records = [line for line in f if line.strip() and json.loads(line)["step"] <= last_step]
     with open(path, "w") as f:
         f.writelines(records)
+
+
+# ---------------------------------------------------------------------------------------------
+# Several training seeds in one program
+
+
+def fit_seeds(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, keys: jax.Array,
+              workdirs: Sequence[str], *, seeds: Sequence[int] | None = None,
+              validation: WindowedDataset | None = None,
+              on_log: Callable[[int, dict], None] | None = None,
+              progress: bool = False) -> TrainState:
+    """`fit` of S seeds at once: one jitted step vmapped over the seeds (train.py).
+
+    keys: [S] init keys (seed s's run alone would take keys[s]); workdirs: S directories, each
+    written as `fit` writes its own (checkpoints/, metrics.jsonl, tensorboard/). Resuming needs
+    every directory of the group at a common checkpoint step (seeds are saved one after another,
+    so after an interruption between them the group resumes from the last step all of them
+    hold). seeds: labels of the seeds in messages (default 0..S-1). on_log(index, record) gets
+    each seed's record. Returns the seed-stacked TrainState (leaves [S, ...]).
+    """
+    validate_train(cfg)
+    workdirs = list(workdirs)
+    if len(workdirs) != len(keys) or len(set(map(os.path.abspath, workdirs))) != len(workdirs):
+        raise ValueError(f"need one distinct work directory per key: {len(keys)} keys, "
+                         f"workdirs {workdirs}")
+    seeds = list(range(len(workdirs))) if seeds is None else list(seeds)
+    if len(jax.devices()) > 1 or cfg.parallelism != "data":
+        # Checked again by make_train_step; here before any file is written.
+        raise ConfigError(
+            f"training several seeds in one program runs on one device with "
+            f"train.parallelism='data' (got {len(jax.devices())} devices, parallelism="
+            f"{cfg.parallelism!r}); train the seeds in separate runs, or make one device visible")
+    checkpoint_dirs = [os.path.join(w, CHECKPOINT_DIR) for w in workdirs]
+    for w in workdirs:
+        os.makedirs(w, exist_ok=True)
+    state = _initial_seed_states(stack, cfg, keys, checkpoint_dirs)
+    resume_step = last_step = int(state.step[0])
+    metrics_paths = [os.path.join(w, METRICS_FILE) for w in workdirs]
+    for path in metrics_paths:
+        _truncate_jsonl(path, resume_step)
+    step_fn = make_train_step(stack, cfg, None, over_seeds=True)
+    validation_fn = _validation_function(stack, cfg, validation)
+    start_time = last_time = time.perf_counter()
+    bar = Progress(cfg.steps, f"train {len(seeds)} seeds", enabled=progress, initial=resume_step)
+    writers = [None] * len(workdirs)
+    try:
+        while int(state.step[0]) < cfg.steps:
+            state, metrics = step_fn(state, dataset)
+            step = int(state.step[0])
+            if step % cfg.log_every == 0 or step >= cfg.steps:
+                check_finite_seeds(state, seeds)
+                now = time.perf_counter()
+                metrics = jax.device_get(metrics)
+                for index, workdir in enumerate(workdirs):
+                    record = {"step": step,
+                              # of the whole group: each seed advanced this many steps
+                              "steps_per_second": (step - last_step) / (now - last_time),
+                              "elapsed_s": now - start_time,
+                              **_flatten(jax.tree_util.tree_map(lambda m: m[index], metrics))}
+                    if validation_fn is not None:
+                        record.update(validation_fn(seed_state(state, index), step))
+                    _append_jsonl(metrics_paths[index], record)
+                    if writers[index] is None:
+                        writers[index] = SummaryWriter(os.path.join(workdir, TENSORBOARD_DIR),
+                                                       start_step=resume_step + 1)
+                    writers[index].scalars(_numeric(record), step)
+                    writers[index].flush()
+                    if on_log is not None:
+                        on_log(index, record)
+                    if index == 0:
+                        bar.update(step, **_loss_postfix(record))
+                last_time, last_step = now, step
+            if step % cfg.checkpoint_every == 0 or step >= cfg.steps:
+                check_finite_seeds(state, seeds)
+                for index, directory in enumerate(checkpoint_dirs):
+                    save_checkpoint(directory, seed_state(state, index), stack, cfg)
+    finally:
+        bar.close()
+        for writer in writers:
+            if writer is not None:
+                writer.close()
+    return state
+
+
+def _initial_seed_states(stack, cfg, keys, checkpoint_dirs) -> TrainState:
+    """Fresh seed-stacked states, or the group's checkpoints at their last common step."""
+    steps = [latest_step(d) for d in checkpoint_dirs]
+    if all(s is None for s in steps):
+        return init_seed_states(stack, cfg, keys)
+    missing = [d for d, s in zip(checkpoint_dirs, steps) if s is None]
+    if missing:
+        raise TrainingError(
+            f"{missing[0]} holds no checkpoint while other seeds of the group do; resume the "
+            f"seeds that trained together as one group, or start the others in another run")
+    common = min(steps)
+    states = []
+    for directory in checkpoint_dirs:
+        if not os.path.isdir(os.path.join(directory, str(common))):  # orbax's step folders
+            raise TrainingError(f"{directory} has no checkpoint at step {common}, the last step "
+                                f"every seed of the group reached; resume the seeds separately")
+        saved_stack, state, _, _ = load_checkpoint(directory, common)
+        if to_dict(saved_stack.config) != to_dict(stack.config):
+            raise TrainingError(
+                f"{directory} holds a different stack configuration; resuming would mix runs. "
+                f"Use another work directory or --overwrite.")
+        states.append(state)
+    for directory in checkpoint_dirs:
+        delete_steps_after(directory, common)  # the group redoes them
+    return stack_seed_states(states)

@@ -13,6 +13,13 @@ the single-device fused step (tests check this).
 A non-finite loss or gradient leaves that module's state untouched and records the first step at
 which it happened; `fit` stops with a message naming the module and the step.
 
+Several training seeds in one program (`init_seed_states`, `make_train_step(..., over_seeds=True)`):
+every leaf of the TrainState gains a leading seed axis [S, ...] and the fused step is vmapped
+over it, the dataset shared. Seed s keeps its own init key, batch-sampling key and module keys,
+so its numbers are those of a run of that seed alone, within float tolerance (tests check this);
+the S small programs become one larger one, which keeps a CPU's cores busier than one seed's step.
+This runs on one device with parallelism="data".
+
 Adam runs on one flat vector per module (the gradient leaves concatenated; the moments stored
 flat): its update, the finiteness check and the global norm are then a few large kernels instead
 of several per parameter leaf (a U-Net has ~150 leaves; on an H100 the per-leaf form cost about
@@ -31,7 +38,7 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from dstacks_jax.configs import OptimizerConfig, TrainConfig, validate_train
+from dstacks_jax.configs import ConfigError, OptimizerConfig, TrainConfig, validate_train
 from dstacks_jax.data.windows import Batch, WindowedDataset, sample_batch
 from dstacks_jax.modules import Module, Window
 from dstacks_jax.stack import DecisionStack
@@ -93,6 +100,29 @@ def init_train_state(stack: DecisionStack, cfg: TrainConfig, key: jax.Array) -> 
     if host is None or _default_device().platform == "cpu" or isinstance(key, jax.core.Tracer):
         return init(key)
     return init_on_host(init, key, host)
+
+
+def init_seed_states(stack: DecisionStack, cfg: TrainConfig, keys: jax.Array) -> TrainState:
+    """The states of S seeds stacked along a leading axis: keys [S] (one init key per seed, as
+    `init_train_state` takes) -> TrainState with leaves [S, ...]; slice s equals
+    init_train_state(stack, cfg, keys[s])."""
+    if keys.ndim != 1 + (0 if jnp.issubdtype(keys.dtype, jax.dtypes.prng_key) else 1):
+        raise ValueError(f"keys must be a [S] batch of keys, got shape {keys.shape}")
+    init = jax.jit(jax.vmap(lambda k: _init_train_state(stack, cfg, k)))
+    host = _host_cpu()
+    if host is None or _default_device().platform == "cpu":
+        return init(keys)
+    return init_on_host(init, keys, host)
+
+
+def seed_state(states: TrainState, index: int) -> TrainState:
+    """Seed `index`'s TrainState out of a seed-stacked one (leaves [S, ...] -> [...])."""
+    return jax.tree_util.tree_map(lambda x: x[index], states)
+
+
+def stack_seed_states(states: list[TrainState]) -> TrainState:
+    """Per-seed TrainStates (same structure) -> one with a leading seed axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
 
 
 def init_on_host(init: Callable[[jax.Array], Any], key: jax.Array, host: jax.Device) -> Any:
@@ -220,14 +250,24 @@ def make_fused_step(stack: DecisionStack, cfg: TrainConfig, mesh: Mesh | None = 
     return one_step
 
 
-def make_train_step(stack: DecisionStack, cfg: TrainConfig, mesh: Mesh | None = None) -> Callable:
+def make_train_step(stack: DecisionStack, cfg: TrainConfig, mesh: Mesh | None = None, *,
+                    over_seeds: bool = False) -> Callable:
     """`train_step(state, dataset) -> (state, metrics)` running `steps_per_call` fused steps.
 
     One jitted program per call (a `lax.scan` over `steps_per_call` steps off the CPU); metrics
     are the last step's. With a mesh of several devices the batch is sharded along axis 'data'
-    (data parallelism).
+    (data parallelism). over_seeds: `state` is seed-stacked (`init_seed_states`; leaves
+    [S, ...]) and the step is vmapped over the seeds, metrics [S]; one device only.
     """
+    if over_seeds and (cfg.parallelism != "data" or (mesh is not None and mesh.size > 1)):
+        raise ConfigError(
+            f"training several seeds in one program runs on one device with "
+            f"train.parallelism='data' (got parallelism={cfg.parallelism!r}"
+            f"{f', {mesh.size} devices' if mesh is not None else ''}); train the seeds in "
+            f"separate runs, or make one device visible")
     one_step = make_fused_step(stack, cfg, mesh)
+    if over_seeds:
+        one_step = jax.vmap(one_step, in_axes=(0, None))
 
     def scanned_steps(state: TrainState, dataset: WindowedDataset):
         state, metrics = jax.lax.scan(lambda s, _: one_step(s, dataset), state, None,
@@ -307,6 +347,18 @@ def make_module_parallel_step(stack: DecisionStack, cfg: TrainConfig,
 def data_mesh(devices: list | None = None) -> Mesh:
     """A 1-D mesh named 'data' over the given (default: all) devices."""
     return Mesh(np.asarray(devices or jax.devices()), ("data",))
+
+
+def check_finite_seeds(states: TrainState, seeds) -> None:
+    """check_finite of a seed-stacked state's update records; the error names the seed
+    (`seeds[s]`)."""
+    for role, module_state in states.modules.items():
+        bad = np.asarray(module_state.first_nonfinite_step)
+        for index in np.flatnonzero(bad >= 0)[:1]:
+            raise NonFiniteError(
+                f"seed {seeds[index]}: module '{role}' produced a non-finite loss or gradient at "
+                f"step {int(bad[index])}; its update was skipped and training stopped before "
+                f"saving. Check the dataset for NaN/inf values or lower the learning rate.")
 
 
 def check_finite(state: TrainState, metrics: dict | None = None) -> None:

@@ -1,0 +1,114 @@
+"""Several training seeds in one jitted program: the same numbers as separate runs, per-seed work
+directories, resume per seed group, rejected combinations."""
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dstacks_jax import checkpoints
+from dstacks_jax.configs import ConfigError
+from dstacks_jax.loop import fit, fit_seeds
+from dstacks_jax.stack import DecisionStack
+from dstacks_jax.testing import tiny_dataset, tiny_stack_config, tiny_train_config
+from dstacks_jax.train import (TrainingError, check_finite_seeds, init_seed_states,
+                               init_train_state, make_train_step, seed_state)
+
+FAST = ("transformer", "mlp", "mlp")
+# Vmapping over seeds batches the GEMMs differently; four Adam steps keep the runs within this
+# absolute tolerance (float32 parameters of order 0.1-1).
+ATOL = 1e-5
+
+
+def _setup(**train_overrides):
+    cfg = tiny_stack_config(*FAST)
+    dataset = tiny_dataset(cfg)
+    # adam_eps raised as in the fused-vs-separate test: zero-gradient parameters would otherwise
+    # turn float noise into +-lr updates.
+    train = tiny_train_config(adam_eps=1e-3, **train_overrides)
+    return DecisionStack(cfg, dataset.normalizers), dataset, train
+
+
+def _assert_close(a, b, atol=ATOL):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=0)
+
+
+def _keys(seeds):
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+
+
+def test_seed_stacked_init_equals_per_seed_init():
+    stack, _, cfg = _setup()
+    states = init_seed_states(stack, cfg, _keys([0, 5]))
+    for index, seed in enumerate([0, 5]):
+        _assert_close(seed_state(states, index), init_train_state(stack, cfg,
+                                                                  jax.random.PRNGKey(seed)), 0.0)
+
+
+def test_two_seeds_in_one_program_equal_two_separate_runs_and_resume_per_group(tmp_path):
+    """One program for seeds 0 and 1 = the two runs alone (params, checkpoints, logged losses);
+    a group interrupted between its seeds' saves resumes from the last step all of them hold."""
+    stack, dataset, cfg = _setup(steps=4, log_every=2, checkpoint_every=2)
+    dirs = [str(tmp_path / "group" / f"seed_{s}") for s in (0, 1)]
+    group = fit_seeds(stack, cfg, dataset, _keys([0, 1]), dirs, seeds=[0, 1])
+    assert group.step.shape == (2,) and int(group.step[0]) == 4
+    alone = {}
+    for index, seed in enumerate((0, 1)):
+        alone[seed] = fit(stack, cfg, dataset, jax.random.PRNGKey(seed),
+                          str(tmp_path / f"alone{seed}"))
+        _assert_close(seed_state(group, index), alone[seed])
+        # Each seed's directory holds its own checkpoint and metrics, as a separate run's does.
+        _, restored, _, meta = checkpoints.load_checkpoint(os.path.join(dirs[index],
+                                                                        "checkpoints"))
+        assert meta["step"] == 4
+        _assert_close(restored, alone[seed])
+        records = [json.loads(line) for line in open(os.path.join(dirs[index], "metrics.jsonl"))]
+        separate = [json.loads(line) for line in
+                    open(tmp_path / f"alone{seed}" / "metrics.jsonl")]
+        assert [r["step"] for r in records] == [2, 4]
+        np.testing.assert_allclose([r["train/action/loss"] for r in records],
+                                   [r["train/action/loss"] for r in separate], rtol=1e-4)
+        assert os.path.isdir(os.path.join(dirs[index], "tensorboard"))
+    # The two seeds really differ (their own init and batch keys).
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(seed_state(group, 0).modules)[0]),
+                           np.asarray(jax.tree_util.tree_leaves(seed_state(group, 1).modules)[0]))
+
+    # Resume: the group trained to step 2, then seed 0 alone got one checkpoint further (as
+    # when the process stops between the seeds' saves at step 4).
+    resumed_dirs = [str(tmp_path / "resumed" / f"seed_{s}") for s in (0, 1)]
+    fit_seeds(stack, dataclasses.replace(cfg, steps=2), dataset, _keys([0, 1]), resumed_dirs)
+    fit(stack, cfg, dataset, jax.random.PRNGKey(0), resumed_dirs[0])
+    resumed = fit_seeds(stack, cfg, dataset, _keys([7, 8]), resumed_dirs)  # keys unused on resume
+    _assert_close(resumed, group)
+    steps = [json.loads(line)["step"]
+             for line in open(os.path.join(resumed_dirs[0], "metrics.jsonl"))]
+    assert steps == [2, 4]
+
+
+def test_seed_group_refuses_mixed_or_unsupported_groups(tmp_path, key):
+    stack, dataset, cfg = _setup(steps=2, log_every=2, checkpoint_every=2)
+    checkpoints.save_checkpoint(str(tmp_path / "a" / "checkpoints"),
+                                init_train_state(stack, cfg, key), stack, cfg)
+    with pytest.raises(TrainingError, match="holds no checkpoint while other seeds"):
+        fit_seeds(stack, cfg, dataset, _keys([0, 1]), [str(tmp_path / "a"), str(tmp_path / "b")])
+    with pytest.raises(ConfigError, match="parallelism='data'"):
+        fit_seeds(stack, dataclasses.replace(cfg, parallelism="modules"), dataset,
+                  _keys([0, 1]), [str(tmp_path / "c"), str(tmp_path / "d")])
+    with pytest.raises(ConfigError, match="parallelism='data'"):
+        make_train_step(stack, dataclasses.replace(cfg, parallelism="modules"), over_seeds=True)
+    with pytest.raises(ValueError, match="one distinct work directory per key"):
+        fit_seeds(stack, cfg, dataset, _keys([0, 1]), [str(tmp_path / "e")] * 2)
+
+
+def test_a_diverging_seed_is_named(tmp_path):
+    stack, dataset, cfg = _setup()
+    poisoned = dataset.replace(rewards=dataset.rewards.at[:].set(jnp.nan))
+    states, _ = make_train_step(stack, cfg, over_seeds=True)(
+        init_seed_states(stack, cfg, _keys([3, 4])), poisoned)
+    with pytest.raises(TrainingError, match=r"seed 3: module 'reward' .* at step 0"):
+        check_finite_seeds(states, [3, 4])
