@@ -50,6 +50,7 @@ def test_seed_stacked_init_equals_per_seed_init():
                                                                   jax.random.PRNGKey(seed)), 0.0)
 
 
+@pytest.mark.slow
 def test_two_seeds_in_one_program_equal_two_separate_runs_and_resume_per_group(tmp_path):
     """One program for seeds 0 and 1 = the two runs alone (params, checkpoints, logged losses);
     a group interrupted between its seeds' saves resumes from the last step all of them hold."""
@@ -112,3 +113,31 @@ def test_a_diverging_seed_is_named(tmp_path):
         init_seed_states(stack, cfg, _keys([3, 4])), poisoned)
     with pytest.raises(TrainingError, match=r"seed 3: module 'reward' .* at step 0"):
         check_finite_seeds(states, [3, 4])
+
+
+def test_seeds_evaluate_in_one_rollout_like_separate_evaluations():
+    """Three seeds' (here linear, noisy) policies in one rollout: each seed's returns, scores and
+    trajectories equal its own evaluation on the same evaluation key."""
+    from dstacks_jax.envs import Policy, make, make_evaluate, make_evaluate_seeds
+
+    def make_policy(w):
+        def act(state, obs, goal, key, previous_reward):
+            noise = 0.1 * jax.random.normal(key, (2,))
+            return jnp.tanh(w @ jnp.concatenate([obs, goal]) + noise), state + previous_reward
+        return Policy(init=lambda obs, goal, key: jnp.zeros(()), act=act)
+
+    weights = jax.random.normal(jax.random.PRNGKey(1), (3, 2, 6))
+    env = make("maze2d-umaze", reward="dense")
+    key = jax.random.PRNGKey(1000)
+    together = make_evaluate_seeds(make_policy, weights, env, 4, max_steps=30, backend="cpu",
+                                   return_trajectories=True)(key)
+    assert len(together) == 3
+    for s in range(3):
+        alone = make_evaluate(make_policy(weights[s]), env, 4, max_steps=30, backend="cpu",
+                              return_trajectories=True)(key)
+        np.testing.assert_allclose(together[s].returns, alone.returns, rtol=1e-5)
+        np.testing.assert_allclose(together[s].scores, alone.scores, rtol=1e-5, atol=1e-4)
+        np.testing.assert_array_equal(together[s].lengths, alone.lengths)
+        np.testing.assert_allclose(np.asarray(together[s].trajectories.observations),
+                                   np.asarray(alone.trajectories.observations), atol=1e-5)
+    assert not np.allclose(together[0].returns, together[1].returns)
