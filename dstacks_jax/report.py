@@ -1,0 +1,264 @@
+"""Result tables from run directories: markdown, JSON and bar plots, one row per
+(table, dataset, method), mean and standard error across training seeds.
+
+A run directory is one training seed's work directory holding config.json (the resolved
+experiment, written by training) and eval.json (written by evaluation). Directories given are
+searched recursively, so a multi-seed work directory (seed_<s>/ sub-directories) or a folder of
+runs can be passed whole.
+
+Grouping, from config.json:
+  table    maze2d (Table 1), compositional (action-transformed Maze2D, Table 7),
+           locomotion-mdp (Table 2) or locomotion-pomdp (Table 3);
+  dataset  data.name (else the file name of data.path), with the env variant appended:
+           [pomdp=...], [multi_goal], [dense], [reflect_x] / [rotate30];
+  method   the three module kinds, observation/reward/action ("-" for an unused reward module).
+Per group: each seed's score is its eval.json score_mean (the mean normalised score of its
+episodes); the row's mean is the mean of those and its standard error their sample standard
+deviation (ddof 1) / sqrt(number of seeds), undefined (null, shown as "n/a") for one seed.
+Every row also names its seeds, episodes per seed, training budget (steps x batch size, model
+size), devices and library versions (from eval.json where recorded).
+
+    python -m dstacks_jax.report RUN_DIR... --out DIR      # DIR/report.md, report.json, *.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+CONFIG_FILE = "config.json"
+EVAL_FILE = "eval.json"
+TABLE_ORDER = ("maze2d", "compositional", "locomotion-mdp", "locomotion-pomdp")
+
+
+class ReportError(ValueError):
+    """A run directory is missing, unreadable or inconsistent with its group."""
+
+
+def library_versions() -> dict[str, str]:
+    """Versions of Python and the libraries a result depends on (recorded in eval.json)."""
+    import platform
+    from importlib import metadata
+
+    import dstacks_jax
+
+    out = {"python": platform.python_version(), "dstacks_jax": dstacks_jax.__version__}
+    for package in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "mujoco", "mujoco-mjx",
+                    "brax", "numpy"):
+        try:
+            out[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def find_runs(paths: Sequence[str]) -> list[str]:
+    """Every directory under `paths` (themselves included) holding config.json and eval.json,
+    sorted. A path that does not exist, or under which no run is found, is an error."""
+    found = set()
+    for path in paths:
+        if not os.path.isdir(path):
+            raise ReportError(f"{path!r} is not a directory")
+        before = len(found)
+        for root, _, files in os.walk(path):
+            if CONFIG_FILE in files and EVAL_FILE in files:
+                found.add(os.path.normpath(root))
+        if len(found) == before:
+            raise ReportError(f"no run (a directory with {CONFIG_FILE} and {EVAL_FILE}) "
+                              f"under {path!r}")
+    return sorted(found)
+
+
+def load_run(directory: str) -> dict:
+    """One run's record: its grouping labels, seed, score and provenance."""
+    config, evaluation = (_read_json(os.path.join(directory, name))
+                          for name in (CONFIG_FILE, EVAL_FILE))
+    for key in ("score_mean", "num_episodes"):
+        if key not in evaluation:
+            raise ReportError(f"{os.path.join(directory, EVAL_FILE)} has no {key!r}")
+    score = evaluation["score_mean"]
+    if score is None or not math.isfinite(score):
+        raise ReportError(f"{os.path.join(directory, EVAL_FILE)}: score_mean is {score} (an env "
+                          f"without D4RL reference returns cannot be tabled)")
+    return {"dir": directory, "table": table_of(config), "dataset": dataset_of(config),
+            "method": method_of(config), "seed": config.get("seed"),
+            "score": float(score), "num_episodes": int(evaluation["num_episodes"]),
+            "eval_seed": evaluation.get("eval_seed"), "step": evaluation.get("step"),
+            "budget": budget_of(config), "device": evaluation.get("device"),
+            "versions": evaluation.get("versions")}
+
+
+def table_of(config: dict) -> str:
+    env = config.get("env", {})
+    name = env.get("name") or config.get("data", {}).get("name", "")
+    if name.startswith("maze2d"):
+        return "compositional" if env.get("action_transform") else "maze2d"
+    return "locomotion-pomdp" if env.get("pomdp") else "locomotion-mdp"
+
+
+def dataset_of(config: dict) -> str:
+    data, env = config.get("data", {}), config.get("env", {})
+    name = data.get("name") or os.path.splitext(os.path.basename(data.get("path", "")))[0]
+    tags = []
+    if env.get("pomdp"):
+        tags.append(f"pomdp={env['pomdp']}")
+    if env.get("multi_goal"):
+        tags.append("multi_goal")
+    if env.get("reward") == "dense":
+        tags.append("dense")
+    if env.get("action_transform"):
+        tags.append(env["action_transform"])
+    return name + "".join(f" [{t}]" for t in tags)
+
+
+def method_of(config: dict) -> str:
+    stack = config.get("stack", {})
+    if not stack:
+        return "unknown"
+    reward = stack["reward"]["kind"] if stack.get("use_reward", True) else "-"
+    return f"{stack['observation']['kind']}/{reward}/{stack['action']['kind']}"
+
+
+def budget_of(config: dict) -> str:
+    train, stack = config.get("train", {}), config.get("stack", {})
+    text = f"{train.get('steps')} steps x batch {train.get('batch_size')}"
+    observation = stack.get("observation", {})
+    if observation.get("kind") == "diffusion":
+        unet = observation.get("unet", {})
+        text += f", U-Net {unet.get('dim')}x{tuple(unet.get('dim_mults', ()))}"
+    return text
+
+
+def mean_and_stderr(values: Sequence[float]) -> tuple[float, float | None]:
+    """(mean, sample std / sqrt(n)); the standard error is None for a single value."""
+    x = np.asarray(values, np.float64)
+    if x.size == 0:
+        raise ValueError("no values")
+    stderr = float(np.std(x, ddof=1) / np.sqrt(x.size)) if x.size > 1 else None
+    return float(np.mean(x)), stderr
+
+
+def group_runs(runs: Iterable[dict]) -> list[dict]:
+    """Rows of (table, dataset, method) groups, ordered by table, dataset, method."""
+    groups: dict[tuple, list[dict]] = {}
+    for run in runs:
+        groups.setdefault((run["table"], run["dataset"], run["method"]), []).append(run)
+    rows = []
+    for (table, dataset, method), members in groups.items():
+        members.sort(key=lambda r: (r["seed"] is None, r["seed"]))
+        seeds = [r["seed"] for r in members]
+        if len(set(seeds)) != len(seeds):
+            dirs = [r["dir"] for r in members]
+            raise ReportError(f"{table} / {dataset} / {method}: training seed listed twice "
+                              f"({seeds}) among {dirs}; pass each run once")
+        mean, stderr = mean_and_stderr([r["score"] for r in members])
+        rows.append({
+            "table": table, "dataset": dataset, "method": method,
+            "score_mean": mean, "score_stderr": stderr, "num_seeds": len(members),
+            "seeds": seeds, "seed_scores": [r["score"] for r in members],
+            "episodes_per_seed": sorted({r["num_episodes"] for r in members}),
+            "eval_seeds": sorted({r["eval_seed"] for r in members if r["eval_seed"] is not None}),
+            "budget": sorted({r["budget"] for r in members}),
+            "devices": sorted({r["device"] for r in members if r["device"]}),
+            "versions": _distinct([r["versions"] for r in members if r["versions"]]),
+            "dirs": [r["dir"] for r in members]})
+    order = {t: i for i, t in enumerate(TABLE_ORDER)}
+    rows.sort(key=lambda r: (order.get(r["table"], len(order)), r["table"], r["dataset"],
+                             r["method"]))
+    return rows
+
+
+def markdown(rows: Sequence[dict]) -> str:
+    """One markdown table per paper table; scores as mean +- standard error across seeds."""
+    lines = []
+    for table in _tables(rows):
+        lines += [f"## {table}", "",
+                  "| dataset | method | score | seeds | episodes / seed | budget | device |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            if r["table"] != table:
+                continue
+            err = "n/a" if r["score_stderr"] is None else f"{r['score_stderr']:.1f}"
+            lines.append(
+                f"| {r['dataset']} | {r['method']} | {r['score_mean']:.1f} +- {err} | "
+                f"{r['num_seeds']} ({', '.join(map(str, r['seeds']))}) | "
+                f"{', '.join(map(str, r['episodes_per_seed']))} | {'; '.join(r['budget'])} | "
+                f"{', '.join(r['devices']) or 'n/a'} |")
+        lines.append("")
+    versions = _distinct([v for r in rows for v in r["versions"]])
+    if versions:
+        lines += ["Library versions: " + "; ".join(
+            ", ".join(f"{k} {v}" for k, v in sorted(entry.items())) for entry in versions), ""]
+    lines.append("Score: D4RL normalised score; mean across training seeds +- standard error "
+                 "(sample std / sqrt(seeds)) of the seeds' mean episode scores.")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(paths: Sequence[str], out_dir: str, plots: bool = True) -> dict:
+    """Finds the runs under `paths`, writes out_dir/report.md, report.json and (plots) one bar
+    plot per table, out_dir/<table>.png; returns the JSON record."""
+    runs = [load_run(d) for d in find_runs(paths)]
+    rows = group_runs(runs)
+    os.makedirs(out_dir, exist_ok=True)
+    record = {"runs": len(runs), "rows": rows}
+    with open(os.path.join(out_dir, "report.json"), "w") as f:
+        json.dump(record, f, indent=2, allow_nan=False)
+    with open(os.path.join(out_dir, "report.md"), "w") as f:
+        f.write(markdown(rows))
+    if plots:
+        from dstacks_jax.envs.plots import plot_score_bars
+
+        for table in _tables(rows):
+            members = [r for r in rows if r["table"] == table]
+            bars = {f"{r['dataset']}\n{r['method']}": (r["score_mean"], r["score_stderr"] or 0.0)
+                    for r in members}
+            fig = plot_score_bars(bars, title=f"{table}: mean +- s.e. across seeds")
+            fig.savefig(os.path.join(out_dir, f"{table}.png"), dpi=100)
+    return record
+
+
+def _tables(rows: Sequence[dict]) -> list[str]:
+    return list(dict.fromkeys(r["table"] for r in rows))
+
+
+def _distinct(items: Sequence[Any]) -> list[Any]:
+    out = []
+    for item in items:
+        if item not in out:
+            out.append(item)
+    return out
+
+
+def _read_json(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ReportError(f"cannot read {path}: {e}") from e
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m dstacks_jax.report", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dirs", nargs="+", help="run directories or folders holding runs")
+    parser.add_argument("--out", required=True, help="where report.md / report.json / plots go")
+    parser.add_argument("--no-plots", action="store_true", help="tables only")
+    args = parser.parse_args(argv)
+    try:
+        record = write_report(args.dirs, args.out, plots=not args.no_plots)
+    except ReportError as e:
+        print(f"report: error: {e}", file=sys.stderr)
+        return 2
+    print(f"{record['runs']} runs, {len(record['rows'])} rows: "
+          f"{os.path.join(args.out, 'report.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
