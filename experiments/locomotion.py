@@ -3,20 +3,30 @@ medium-expert (the paper's Tables 2 and 3, and the occlusion sensitivity table).
 
     dstacks run --config experiments/locomotion.py:hopper-medium                  # MDP
     dstacks run --config experiments/locomotion.py:hopper-medium,pomdp=true       # POMDP
+    dstacks run --config experiments/locomotion.py:hopper-medium,budget=cpu --seeds 0,1,2
     dstacks run --config experiments/locomotion.py:walker2d-medium-replay,budget=0.01
     dstacks run --config experiments/locomotion.py:hopper-medium-expert,pomdp=first2_velocity
 
-Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=1.0]'.
+Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number>]'.
   pomdp: true hides the last two velocity dims (hopper 11 -> 9 observation dims, walker2d and
     halfcheetah 17 -> 15), as the main POMDP table; a preset name (last2_velocity,
     first2_velocity, middle2_velocity, first2_position) picks another occlusion. The evaluation env
     hides the dims (env.pomdp) and the training data is occluded the same way.
-  budget: scales train.steps (2e6 at 1.0) and the log / checkpoint / EMA-start steps; 0.01 is a
-    20k-step run.
+  budget: paper (the default, = 1.0) is the paper's model and run length; a number scales
+    train.steps (2e6 at 1.0) and the log / checkpoint / EMA-start steps, the model kept (0.01 is
+    a 20k-step run); cpu is a smaller model and run sized for one table cell (3 training seeds in
+    one program, 15 evaluation episodes each) on a 2-core CPU, below.
 
-Stack: diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, guidance 1.8 / 2.2,
+Stack (paper): diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, guidance 1.8 / 2.2,
 temperature 0.1 / 0.5 for MDP / POMDP, horizon 100), transformer reward and action modules over
 50 past + 20 planned steps; target return per dataset (dstacks_jax/paper_recipes.py).
+
+budget=cpu: the same conditioning (classifier-free guidance and temperature of the paper, return
+targets per dataset) at a CPU size: U-Net 32 x (1, 2, 4), K = 20 (epsilon prediction, as the
+paper), plan of CPU_HORIZON steps, transformers of width 64 (2 + 2 layers, FFN 256) over
+CPU_CONTEXT past + planned steps, Adam 1e-3 with EMA 0.99 every step from step 200, CPU_TRAIN_STEPS
+steps. Measured on the 2-core CPU (benchmarks/seeds.py; results/bench/budgets_cpu.json): see
+CPU_MINUTES.
 
 Data: data.name='<env>-<dataset>' is looked up in the data directory ($DSTACKS_DATA or
 ~/.dstacks/data, D4RL's file names accepted); locomotion datasets are not generated on demand
@@ -27,10 +37,59 @@ import ml_collections
 
 from dstacks_jax import paper_recipes
 
+CPU_HORIZON = 32
+CPU_CONTEXT = (8, 8)  # (context_history, context_future)
+CPU_TRAIN_STEPS = 3000
+# Minutes of one cell (3 seeds in one program: training + evaluation of 3 x 15 episodes of 1000
+# steps) on the 2-core CPU, and where the number comes from.
+CPU_MINUTES = None
+
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
-    args = paper_recipes.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": 1.0})
+    args = paper_recipes.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": "paper"})
     env, dataset = paper_recipes.split_dataset_name(args["dataset"])
     pomdp = {"true": True, "1": True, "false": False, "0": False, "": False}.get(
         args["pomdp"].lower(), args["pomdp"])
-    return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp, budget=args["budget"])
+    if args["budget"] == "cpu":
+        return cpu_config(env, dataset, pomdp=pomdp)
+    return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp,
+                                    budget=paper_budget(args["budget"]))
+
+
+def paper_budget(text: str) -> float:
+    """'paper' -> 1.0; a number -> that fraction of the paper's run (checked > 0)."""
+    if text == "paper":
+        return 1.0
+    try:
+        return paper_recipes.check_budget(float(text))
+    except ValueError:
+        raise ValueError(f"budget: expected paper, cpu or a number > 0, got {text!r}") from None
+
+
+def cpu_config(env: str, dataset: str, pomdp: bool | str = False,
+               **stack_options) -> ml_collections.ConfigDict:
+    """budget=cpu: the paper's experiment with a CPU-sized model and run."""
+    config = paper_recipes.locomotion_config(env, dataset, pomdp=pomdp, **stack_options)
+    apply_cpu_model(config, CPU_HORIZON, CPU_CONTEXT, CPU_TRAIN_STEPS)
+    return config
+
+
+def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, context: tuple[int, int],
+                    steps: int) -> None:
+    """CPU-sized modules and run on a paper locomotion `config`, in place; the sampler's
+    conditioning (guidance weight, temperature) stays the paper's."""
+    unet = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5, conv_impl="auto")
+    transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=256)
+    stack = config.stack
+    for role in ("observation", "reward", "action"):
+        stack[role].unet.update(unet)
+        stack[role].diffusion.update(dict(num_steps=20, ddim_steps=10))
+        stack[role].transformer.update(transformer)
+    stack.update(dict(obs_horizon=horizon, context_history=context[0],
+                      context_future=context[1]))
+    train = config.train
+    per_call = 50
+    train.update(dict(steps=steps, log_every=100, checkpoint_every=steps,
+                      steps_per_call=per_call))
+    for role in ("observation", "reward", "action"):
+        train[role].update(dict(learning_rate=1e-3, ema_decay=0.99, ema_every=1, ema_start=200))
