@@ -32,8 +32,9 @@ from benchmarks import common
 from dstacks_jax.configs import to_dict
 from dstacks_jax.data.normalizers import fit_data_normalizers
 from dstacks_jax.data.windows import make_windowed_dataset
-from dstacks_jax.experiment import (build_stack_config, load_experiment_config,
-                                    make_experiment_env, parse_experiment)
+from dstacks_jax.experiment.environment import make_experiment_env
+from dstacks_jax.experiment.spec import (build_stack_config, load_experiment_config,
+                                         parse_experiment)
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.testing import synthetic_episodes
 from dstacks_jax.train import init_seed_states, make_fused_step, seed_state

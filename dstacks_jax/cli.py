@@ -1,13 +1,17 @@
 """The `dstacks` command: `dstacks <run|train|evaluate|datagen|sweep> --config FILE [--config.x=y ...]`
-and `dstacks export --workdir DIR --out DIR`.
+and `dstacks export --workdir DIR --out DIR`, `dstacks report DIR... --out DIR`.
 
 Thin on purpose: parse flags (absl + ml_collections config_flags, config locked so unknown keys
 fail), read them once into `Options`, call the command's function from `COMMANDS` (one library
-call each), turn user errors into a message and an exit code.
+call each), turn user errors into a message and an exit code. A command with its own argument
+parser (`report`, which takes directories, not an experiment) gets the raw arguments instead.
 
 Exit codes: 0 success; 2 a user error (bad flags or config, a missing, malformed or corrupt
 dataset or checkpoint, a run that cannot resume); 3 training stopped because a module's loss,
 gradient or parameters became NaN or infinite (the checkpoints written before are kept).
+
+--seeds 0,1,2 (run / train / evaluate): the seeds train in ONE program and evaluate in ONE
+rollout, each in WORKDIR/seed_<s>/ (dstacks_jax/experiment/seeds.py).
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ def _define_flags() -> None:
     for role in MODULE_ROLES:
         flags.DEFINE_string(f"{role}_checkpoint", None,
                             f"evaluate: take the {role} module from this checkpoint directory")
+    flags.DEFINE_string("seeds", None, "run / train / evaluate several training seeds in one "
+                        "program, e.g. 0,1,2 (the experiment's seed is replaced by each); seed s "
+                        "works in WORKDIR/seed_<s>/")
     flags.DEFINE_enum("sweep", None, ["target_return", "guidance_weight"],
                       "sweep: what to sweep (guidance_weight: the observation module's, at "
                       "eval.target_return)")
@@ -71,6 +78,7 @@ class Options:
       module_checkpoints: role -> checkpoint directory of the --<role>_checkpoint flags given.
       sweep, values: sweep: what to sweep and the comma-separated values (None if not given).
       out, batch_size, platforms: export: output directory, environments per call, platforms.
+      seeds: the training seeds of --seeds, or None (one run of the experiment's seed).
     """
 
     config: Any
@@ -83,15 +91,19 @@ class Options:
     out: str | None = None
     batch_size: int = 1
     platforms: tuple[str, ...] = ()
+    seeds: tuple[int, ...] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class Command:
-    """One `dstacks <name>` command: its line in the usage text and the function it runs."""
+    """One `dstacks <name>` command: its line in the usage text and the function it runs:
+    `run(options)` after the shared flags are parsed, or, for a command with its own argument
+    parser, `main(arguments) -> exit code` on the raw arguments after the command name."""
 
     summary: str
-    run: Callable[[Options], None]
+    run: Callable[[Options], None] | None = None
     needs_config: bool = True  # False: everything comes from the checkpoint (export)
+    main: Callable[[list[str]], int] | None = None
 
 
 def _usage() -> str:
@@ -150,12 +162,17 @@ def _read_options(flag_values: flags.FlagValues) -> Options:
     checkpoints = {role: flag_values[f"{role}_checkpoint"].value for role in MODULE_ROLES
                    if flag_values[f"{role}_checkpoint"].value}
     platforms = tuple(p.strip() for p in flag_values.platforms.split(",") if p.strip())
+    seeds = None
+    if flag_values.seeds is not None:
+        from dstacks_jax.experiment.seeds import parse_seeds
+
+        seeds = tuple(parse_seeds(flag_values.seeds))
     return Options(config=flag_values.config, workdir=workdir, overwrite=flag_values.overwrite,
                    progress=flag_values.progress,
                    module_checkpoints=types.MappingProxyType(checkpoints),
                    sweep=flag_values.sweep, values=flag_values.values,
                    out=flag_values.out and os.path.expanduser(flag_values.out),
-                   batch_size=flag_values.batch_size, platforms=platforms)
+                   batch_size=flag_values.batch_size, platforms=platforms, seeds=seeds)
 
 
 def _train(options: Options) -> tuple:
@@ -169,8 +186,20 @@ def _train(options: Options) -> tuple:
     def on_log(record: dict) -> None:
         losses = " ".join(f"{k.split('/')[1]}={v:.4f}" for k, v in record.items()
                           if k.startswith("train/") and k.endswith("/loss"))
-        print(f"step {record['step']}: {losses} ({record['steps_per_second']:.1f} steps/s)",
+        seed = f"seed {record['seed']} " if "seed" in record else ""
+        print(f"{seed}step {record['step']}: {losses} ({record['steps_per_second']:.1f} steps/s)",
               flush=True)
+
+    if options.seeds is not None:
+        from dstacks_jax.experiment.seeds import train_experiment_seeds
+
+        stack, state, workdirs = train_experiment_seeds(
+            options.config, workdir, options.seeds,
+            on_log=None if options.progress else (lambda seed, r: on_log({**r, "seed": seed})),
+            show_progress=options.progress)
+        print(f"trained seeds {list(options.seeds)} to step {int(state.step[0])} in one "
+              f"program; work directories {', '.join(workdirs)}")
+        return stack, state
 
     # With progress on, the bar carries the losses; a line per log step would break its redraws.
     stack, state = train_experiment(options.config, workdir,
@@ -199,11 +228,45 @@ def _evaluate_workdir(options: Options, stack=None, params=None, step=None) -> N
           f"{os.path.join(workdir, 'eval.json')}")
 
 
+def _evaluate_seeds(options: Options, stack=None, params=None, step=None) -> None:
+    """Evaluates the seed group of --seeds in one rollout (default: each seed's latest
+    checkpoint, which must be at one step) and prints each seed's score."""
+    from dstacks_jax.checkpoints import load_checkpoint, stack_params
+    from dstacks_jax.configs import to_dict
+    from dstacks_jax.experiment.seeds import evaluate_stack_seeds, seed_workdirs
+    from dstacks_jax.experiment.spec import parse_experiment
+    from dstacks_jax.train import stack_seed_states
+
+    experiment, _ = parse_experiment(options.config)
+    workdirs = seed_workdirs(options.workdir, options.seeds)
+    if stack is None:
+        loaded = [load_checkpoint(os.path.join(w, "checkpoints")) for w in workdirs]
+        steps = [meta["step"] for _, _, _, meta in loaded]
+        configs = [to_dict(s.config) for s, _, _, _ in loaded]
+        if len(set(steps)) > 1 or any(c != configs[0] for c in configs):
+            raise ConfigError(f"--seeds {list(options.seeds)}: the seeds' latest checkpoints "
+                              f"differ (steps {steps}, or their stacks); evaluate them apart")
+        stack, step = loaded[0][0], steps[0]
+        params = stack_params(stack_seed_states([state for _, state, _, _ in loaded]),
+                              experiment.eval.use_ema)
+    reports = evaluate_stack_seeds(stack, params, experiment, options.seeds, workdirs, step)
+    for report, workdir in zip(reports, workdirs):
+        print(f"{report['env']} seed {report['seed']}: normalised score "
+              f"{report['score_mean']:.1f} +- {report['score_stderr']:.1f} over "
+              f"{report['num_episodes']} episodes; {os.path.join(workdir, 'eval.json')}")
+    print(f"{len(reports)} seeds in one rollout: {reports[0]['wall_time_s']:.0f} s, "
+          f"{reports[0]['backend']} physics")
+
+
 def _is_baseline(options: Options) -> bool:
     """A baseline experiment file (experiments/baselines.py) names a `method`."""
     from dstacks_jax.baselines.runner import is_baseline_config
 
-    return is_baseline_config(options.config)
+    baseline = is_baseline_config(options.config)
+    if baseline and options.seeds is not None:
+        raise ConfigError("--seeds trains Decision Stacks in one program; run a baseline's "
+                          "seeds separately (--config.seed=S)")
+    return baseline
 
 
 def _baseline(options: Options, *, train: bool, evaluate: bool) -> None:
@@ -246,8 +309,11 @@ def _run_command(options: Options) -> None:
         return
     stack, state = _train(options)
     experiment, _ = parse_experiment(options.config)
-    _evaluate_workdir(options, stack, stack_params(state, experiment.eval.use_ema),
-                      int(state.step))
+    params = stack_params(state, experiment.eval.use_ema)
+    if options.seeds is not None:
+        _evaluate_seeds(options, stack, params, int(state.step[0]))
+        return
+    _evaluate_workdir(options, stack, params, int(state.step))
 
 
 def _train_command(options: Options) -> None:
@@ -267,6 +333,12 @@ def _evaluate_command(options: Options) -> None:
                               "run evaluates its own checkpoint")
         _baseline(options, train=False, evaluate=True)
         return
+    if options.seeds is not None:
+        if options.module_checkpoints:
+            raise ConfigError("--seeds evaluates each seed's own checkpoint; it cannot be "
+                              "combined with --<role>_checkpoint")
+        _evaluate_seeds(options)
+        return
     if not options.module_checkpoints:
         _evaluate_workdir(options)
         return
@@ -283,6 +355,12 @@ def _datagen_command(options: Options) -> None:
     with Progress(0, "datagen", enabled=options.progress) as bar:
         path = run_datagen(options.config, progress=bar)
     print(f"wrote {path}")
+
+
+def _report_main(arguments: list[str]) -> int:
+    from dstacks_jax import report
+
+    return report.main(arguments, prog="dstacks report")
 
 
 def _sweep_command(options: Options) -> None:
@@ -333,6 +411,8 @@ COMMANDS: Mapping[str, Command] = types.MappingProxyType({
     "export": Command("write --workdir's planner as jax.export artifacts to --out (runs with "
                       "JAX alone; no --config; docs/planner.md)", _export_command,
                       needs_config=False),
+    "report": Command("tables (markdown, JSON) and bar plots of run directories, mean +- s.e. "
+                      "across seeds: dstacks report DIR... --out DIR", main=_report_main),
 })
 
 
@@ -343,8 +423,8 @@ def _dispatch(argv: list[str], command: str) -> None:
         _fail(f"--config is required\n{_usage()}")
     if not flags.FLAGS["verbosity"].present:  # orbax logs every save at INFO
         logging.set_verbosity(logging.WARNING)
-    options = _read_options(flags.FLAGS)
     try:
+        options = _read_options(flags.FLAGS)
         COMMANDS[command].run(options)
     except NonFiniteError as e:
         _abort(str(e), NON_FINITE_EXIT)
@@ -358,6 +438,8 @@ def main(argv: list[str] | None = None) -> None:
         print(_usage(), file=sys.stderr)
         sys.exit(USAGE_EXIT if len(argv) >= 2 and argv[1] not in ("-h", "--help") else 0)
     command = argv.pop(1)
+    if COMMANDS[command].main is not None:
+        sys.exit(COMMANDS[command].main(argv[1:]))
     app.run(lambda remaining: _dispatch(remaining, command), argv=argv, flags_parser=_parse_flags)
 
 

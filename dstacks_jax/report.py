@@ -18,7 +18,8 @@ deviation (ddof 1) / sqrt(number of seeds), undefined (null, shown as "n/a") for
 Every row also names its seeds, episodes per seed, training budget (steps x batch size, model
 size), devices and library versions (from eval.json where recorded).
 
-    python -m dstacks_jax.report RUN_DIR... --out DIR      # DIR/report.md, report.json, *.png
+    dstacks report RUN_DIR... --out DIR      # DIR/report.md, report.json, <table>.png
+    python -m dstacks_jax.report RUN_DIR... --out DIR
 """
 
 from __future__ import annotations
@@ -243,8 +244,10 @@ def _read_json(path: str) -> dict:
         raise ReportError(f"cannot read {path}: {e}") from e
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dstacks_jax.report", description=__doc__,
+def main(argv: Sequence[str] | None = None, prog: str = "python -m dstacks_jax.report") -> int:
+    """The command line (`dstacks report` / `python -m dstacks_jax.report`); exit code 2 on a
+    bad run directory."""
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dirs", nargs="+", help="run directories or folders holding runs")
     parser.add_argument("--out", required=True, help="where report.md / report.json / plots go")

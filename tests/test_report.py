@@ -103,3 +103,22 @@ def test_mean_and_stderr():
     assert report.mean_and_stderr([7.0]) == (7.0, None)
     with pytest.raises(ValueError):
         report.mean_and_stderr([])
+
+
+def test_dstacks_report_command(tmp_path):
+    import subprocess
+    import sys
+
+    for seed in (0, 1):
+        _run(tmp_path / "runs", f"seed_{seed}", _config(seed), [10.0 * (seed + 1)])
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run([sys.executable, "-m", "dstacks_jax.cli", "report",
+                           str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--no-plots"],
+                          capture_output=True, text=True, cwd=root, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "2 runs, 1 rows" in done.stdout
+    assert "15.0 +- 5.0" in (tmp_path / "out" / "report.md").read_text()
+    bad = subprocess.run([sys.executable, "-m", "dstacks_jax.cli", "report",
+                          str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True, cwd=root, timeout=300)
+    assert bad.returncode == 2 and "is not a directory" in bad.stderr

@@ -1,6 +1,7 @@
 """Several training seeds in one jitted program: the same numbers as separate runs, per-seed work
 directories, resume per seed group, rejected combinations."""
 
+import copy
 import dataclasses
 import json
 import os
@@ -18,6 +19,7 @@ from dstacks_jax.testing import tiny_dataset, tiny_stack_config, tiny_train_conf
 from dstacks_jax.train import (TrainingError, check_finite_seeds, init_seed_states,
                                init_train_state, make_train_step, seed_state)
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = ("transformer", "mlp", "mlp")
 # Vmapping over seeds batches the GEMMs differently; four Adam steps keep the runs within this
 # absolute tolerance (float32 parameters of order 0.1-1).
@@ -116,28 +118,86 @@ def test_a_diverging_seed_is_named(tmp_path):
 
 
 def test_seeds_evaluate_in_one_rollout_like_separate_evaluations():
-    """Three seeds' (here linear, noisy) policies in one rollout: each seed's returns, scores and
+    """Three seeds' (here linear, noisy) policies in one rollout (`make_sweep_evaluate` over
+    their stacked parameters, as the seed groups evaluate): each seed's returns, scores and
     trajectories equal its own evaluation on the same evaluation key."""
-    from dstacks_jax.envs import Policy, make, make_evaluate, make_evaluate_seeds
+    from dstacks_jax.envs import ParamPolicy, make, make_evaluate, make_sweep_evaluate
 
-    def make_policy(w):
-        def act(state, obs, goal, key, previous_reward):
-            noise = 0.1 * jax.random.normal(key, (2,))
-            return jnp.tanh(w @ jnp.concatenate([obs, goal]) + noise), state + previous_reward
-        return Policy(init=lambda obs, goal, key: jnp.zeros(()), act=act)
+    def act(w, state, obs, goal, key, previous_reward):
+        noise = 0.1 * jax.random.normal(key, (2,))
+        return jnp.tanh(w @ jnp.concatenate([obs, goal]) + noise), state + previous_reward
 
+    policy = ParamPolicy(init=lambda w, obs, goal, key: jnp.zeros(()), act=act)
     weights = jax.random.normal(jax.random.PRNGKey(1), (3, 2, 6))
     env = make("maze2d-umaze", reward="dense")
     key = jax.random.PRNGKey(1000)
-    together = make_evaluate_seeds(make_policy, weights, env, 4, max_steps=30, backend="cpu",
-                                   return_trajectories=True)(key)
+    together = make_sweep_evaluate(policy, env, 4, 0, max_steps=30, backend="cpu",
+                                   return_trajectories=True)(key, weights)
     assert len(together) == 3
+    alone_fn = make_evaluate(policy, env, 4, max_steps=30, backend="cpu",
+                             return_trajectories=True)
     for s in range(3):
-        alone = make_evaluate(make_policy(weights[s]), env, 4, max_steps=30, backend="cpu",
-                              return_trajectories=True)(key)
+        alone = alone_fn(key, weights[s])
         np.testing.assert_allclose(together[s].returns, alone.returns, rtol=1e-5)
         np.testing.assert_allclose(together[s].scores, alone.scores, rtol=1e-5, atol=1e-4)
         np.testing.assert_array_equal(together[s].lengths, alone.lengths)
         np.testing.assert_allclose(np.asarray(together[s].trajectories.observations),
                                    np.asarray(alone.trajectories.observations), atol=1e-5)
     assert not np.allclose(together[0].returns, together[1].returns)
+
+
+
+def _tiny_quickstart(data_dir):
+    """The quickstart at test_cli's tiny sizes, its dataset (3,000 steps) generated in data_dir."""
+    from dstacks_jax.experiment.spec import load_experiment_config
+
+    config = load_experiment_config(os.path.join(ROOT, "experiments", "quickstart.py"))
+    config.data.num_steps, config.data.data_dir = 3000, str(data_dir)
+    config.train.update(dict(steps=4, batch_size=4, log_every=2, checkpoint_every=2,
+                             steps_per_call=2))
+    config.stack.update(dict(obs_horizon=24, context_history=3, context_future=3))
+    config.stack.observation.unet.update(dict(dim=8, dim_mults=(1, 2)))
+    config.stack.observation.diffusion.update(dict(num_steps=3, warm_start_steps=2))
+    config.stack.reward.transformer.hidden = 16
+    config.stack.action.transformer.hidden = 16
+    config.eval.update(dict(num_episodes=3, max_steps=6))
+    return config
+
+
+@pytest.mark.slow
+def test_a_seed_group_trains_and_evaluates_like_separate_runs(tmp_path):
+    """dstacks run --seeds 0,1 (library level): per-seed work dirs whose parameters and
+    evaluation scores equal runs of seed 0 and seed 1 alone (params within ATOL, returns within
+    1e-4 relative: the rollout vmaps each seed's policy over its episodes as the single run
+    does, with one more batch axis)."""
+    from dstacks_jax.checkpoints import stack_params
+    from dstacks_jax.experiment.evaluation import evaluate_stack
+    from dstacks_jax.experiment.seeds import evaluate_stack_seeds, train_experiment_seeds
+    from dstacks_jax.experiment.spec import parse_experiment
+    from dstacks_jax.experiment.training import train_experiment
+
+    config = _tiny_quickstart(tmp_path / "data")
+    experiment, _ = parse_experiment(config)
+    stack, group, dirs = train_experiment_seeds(config, str(tmp_path / "group"), [0, 1])
+    assert dirs == [str(tmp_path / "group" / "seed_0"), str(tmp_path / "group" / "seed_1")]
+    reports = evaluate_stack_seeds(stack, stack_params(group), experiment, [0, 1], dirs, 4)
+    for index, seed in enumerate((0, 1)):
+        saved = json.loads(open(os.path.join(dirs[index], "config.json")).read())
+        assert saved["seed"] == seed
+        alone_config = copy.deepcopy(config)
+        alone_config.seed = seed
+        alone_dir = str(tmp_path / f"alone{seed}")
+        alone_stack, alone = train_experiment(alone_config, alone_dir)
+        _assert_close(seed_state(group, index), alone)
+        alone_report = evaluate_stack(alone_stack, stack_params(alone),
+                                      parse_experiment(alone_config)[0], alone_dir, 4)
+        written = json.loads(open(os.path.join(dirs[index], "eval.json")).read())
+        assert written["seed"] == seed and written["num_episodes"] == 3
+        assert written["versions"]["jax"] == jax.__version__
+        np.testing.assert_allclose(written["returns"], alone_report["returns"], rtol=1e-4,
+                                   atol=1e-4)
+        np.testing.assert_allclose(written["scores"], alone_report["scores"], rtol=1e-4,
+                                   atol=1e-3)
+        assert reports[index]["score_mean"] == pytest.approx(written["score_mean"])
+        for name in ("metrics.jsonl", "learning_curves.png", "scores.png", "rollouts.png"):
+            assert os.path.exists(os.path.join(dirs[index], name)), name

@@ -5,6 +5,7 @@
     datasets     the experiment's episodes adapted to its env, normalisers, device windows
     training     train_experiment: train into a work dir (resume guard, resolved config.json)
     evaluation   evaluate_stack: closed-loop scores, eval.json, plots, TensorBoard scalars
+    seeds        several training seeds in one program and one rollout, a work dir per seed
 
 Import from the modules; the package itself imports none of them.
 """

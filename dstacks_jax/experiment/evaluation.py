@@ -28,15 +28,10 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     from dstacks_jax.monitoring.progress import Progress
 
     env = make_experiment_env(experiment)
-    cfg = stack.config
-    if env.observation_size != cfg.obs_dim or env.action_size != cfg.act_dim:
-        raise ConfigError(
-            f"env {env_name_for(experiment)} has observation/action sizes "
-            f"({env.observation_size}, {env.action_size}) but the stack was trained on "
-            f"({cfg.obs_dim}, {cfg.act_dim})")
+    check_env_fits(env, stack, experiment)
     ecfg = experiment.eval
     # Weights and target are arguments of the compiled rollout: one compile per stack shape.
-    target = ecfg.target_return if cfg.goal_kind == "return" else None
+    target = ecfg.target_return if stack.config.goal_kind == "return" else None
     bar = Progress(ecfg.max_steps or env.episode_length, "evaluate", enabled=progress)
     run = make_evaluate(stack.as_param_policy(), env, ecfg.num_episodes,
                         max_steps=ecfg.max_steps or None, backend=ecfg.backend,
@@ -44,25 +39,54 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     start = time.perf_counter()
     with bar:
         result = run(jax.random.PRNGKey(ecfg.seed), stack.planner_inputs(params, target))
-    wall = time.perf_counter() - start
-    report = {
-        "env": env_name_for(experiment), "step": step, "num_episodes": ecfg.num_episodes,
+    report = evaluation_report(experiment, result, step, time.perf_counter() - start,
+                               scored_as=env.name)
+    if workdir is not None:
+        write_evaluation(workdir, experiment, result, report)
+    return report
+
+
+def check_env_fits(env, stack: DecisionStack, experiment: ExperimentConfig) -> None:
+    """ConfigError unless the env's observation / action sizes are the stack's."""
+    cfg = stack.config
+    if env.observation_size != cfg.obs_dim or env.action_size != cfg.act_dim:
+        raise ConfigError(
+            f"env {env_name_for(experiment)} has observation/action sizes "
+            f"({env.observation_size}, {env.action_size}) but the stack was trained on "
+            f"({cfg.obs_dim}, {cfg.act_dim})")
+
+
+def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
+                      wall_time_s: float, scored_as: str) -> dict:
+    """The eval.json record of one EvalResult: per-episode returns, lengths and scores, their
+    mean and standard error, and what produced them (training seed, evaluation seed, device,
+    library versions). scored_as: the env name whose D4RL reference returns gave the scores
+    (e.g. maze2d-umaze-dense)."""
+    from dstacks_jax.report import library_versions
+
+    ecfg = experiment.eval
+    return {
+        "env": env_name_for(experiment), "scored_as": scored_as, "step": step,
+        "seed": experiment.seed, "num_episodes": ecfg.num_episodes,
         "eval_seed": ecfg.seed, "backend": result.backend,
-        "device": str(jax.devices()[0].device_kind), "wall_time_s": wall,
+        "device": str(jax.devices()[0].device_kind), "wall_time_s": wall_time_s,
+        "versions": library_versions(),
         "returns": [float(r) for r in result.returns],
         "lengths": [int(n) for n in result.lengths],
         "scores": [float(s) for s in result.scores],
         "score_mean": result.score_mean, "score_stderr": result.score_stderr,
         "return_mean": float(np.mean(result.returns)),
     }
-    if workdir is not None:
-        os.makedirs(workdir, exist_ok=True)
-        with open(os.path.join(workdir, EVAL_FILE), "w") as f:
-            json.dump(report, f, indent=2)
-        _plot_evaluation(workdir, experiment, result, report)
-        if step is not None:
-            _log_evaluation(workdir, report)
-    return report
+
+
+def write_evaluation(workdir: str, experiment: ExperimentConfig, result, report: dict) -> None:
+    """eval.json and plots into `workdir`; the TensorBoard scalars when report['step'] is set."""
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, EVAL_FILE), "w") as f:
+        json.dump(report, f, indent=2)
+    _plot_evaluation(workdir, experiment, result, report)
+    if report["step"] is not None:
+        _log_evaluation(workdir, report)
 
 
 def _log_evaluation(workdir: str, report: dict) -> None:
