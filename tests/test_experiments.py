@@ -61,6 +61,10 @@ ALL_CASES = (
     + [("reward_ablation", f"hopper-medium,pomdp=true,observation={o},action={a}")
        for o in ("diffusion", "transformer") for a in ("diffusion", "mlp")]
     + [("compositional", c) for c in load("compositional").combinations()]
+    + [("maze2d", f"{m},budget=cpu") for m in ("umaze", "medium", "large")]
+    + [("maze2d", "medium,multi_goal=true,budget=cpu")]
+    + [("locomotion", f"{name},budget=cpu") for name in LOCOMOTION]
+    + [("locomotion", "hopper-medium,pomdp=true,budget=cpu")]
     + [("quickstart", None)]
 )
 ONE_STEP_CASES = [
@@ -165,10 +169,37 @@ def test_budget_scales_training_and_stays_valid(budget):
     assert maze.data.num_steps == (0 if budget == 1.0 else max(20_000, round(2e6 * budget)))
 
 
+def test_named_budgets():
+    """budget=paper is the default (1.0); budget=cpu keeps the experiment (data, env, goal and
+    return conditioning, guidance) at the CPU model size and run length of the file."""
+    maze2d, locomotion = load("maze2d"), load("locomotion")
+    for name, arg in [("maze2d", "medium"), ("locomotion", "hopper-medium,pomdp=true")]:
+        default, _ = parse_experiment(get_config(name, arg))
+        paper, _ = parse_experiment(get_config(name, f"{arg},budget=paper"))
+        assert default == paper and default.train.steps == 2_000_000
+    for maze in ("umaze", "medium", "large"):
+        cpu, fields = parse_experiment(get_config("maze2d", f"{maze},budget=cpu"))
+        paper, paper_fields = parse_experiment(get_config("maze2d", maze))
+        assert cpu.train.steps == maze2d.CPU_TRAIN_STEPS[maze]
+        assert cpu.data.num_steps == maze2d.CPU_DATASET_STEPS[maze]
+        assert fields["obs_horizon"] == maze2d.CPU_HORIZON[maze]
+        assert fields["observation"]["unet"]["dim"] == 32
+        assert (cpu.env, cpu.eval, cpu.data.name) == (paper.env, paper.eval, paper.data.name)
+        assert fields["goal_kind"] == paper_fields["goal_kind"] == "hindsight"
+    cpu, fields = parse_experiment(get_config("locomotion", "walker2d-medium,pomdp=true,budget=cpu"))
+    paper, paper_fields = parse_experiment(get_config("locomotion", "walker2d-medium,pomdp=true"))
+    assert cpu.train.steps == locomotion.CPU_TRAIN_STEPS and cpu.eval == paper.eval
+    assert fields["obs_horizon"] == locomotion.CPU_HORIZON
+    assert fields["observation"]["diffusion"]["guidance_weight"] == 2.2 == \
+        paper_fields["observation"]["diffusion"]["guidance_weight"]
+    assert cpu.env.pomdp == "last2_velocity"
+
+
 @pytest.mark.parametrize("name,arg,needle", [
     ("locomotion", "hopper-easy", "dataset"),
     ("locomotion", "hopper-medium,budget=0", "budget"),
     ("locomotion", "hopper-medium,budget=abc", "budget"),
+    ("maze2d", "umaze,budget=gpu", "budget"),
     ("locomotion", "hopper-medium,pomdp=last3", "pomdp"),
     ("locomotion", "hopper-medium,stepz=3", "stepz"),
     ("maze2d", "tiny", "maze"),

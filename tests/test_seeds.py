@@ -201,3 +201,21 @@ def test_a_seed_group_trains_and_evaluates_like_separate_runs(tmp_path):
         assert reports[index]["score_mean"] == pytest.approx(written["score_mean"])
         for name in ("metrics.jsonl", "learning_curves.png", "scores.png", "rollouts.png"):
             assert os.path.exists(os.path.join(dirs[index], name)), name
+
+
+def test_seeds_flag_errors_exit_with_code_2(tmp_path):
+    import subprocess
+    import sys
+
+    def dstacks(*args):
+        return subprocess.run([sys.executable, "-m", "dstacks_jax.cli", *args,
+                               f"--config={os.path.join(ROOT, 'experiments', 'quickstart.py')}",
+                               f"--workdir={tmp_path}"], capture_output=True, text=True,
+                              cwd=ROOT, timeout=300)
+
+    bad = dstacks("train", "--seeds=0,x")
+    assert bad.returncode == 2 and "--seeds: expected comma-separated integers" in bad.stderr
+    twice = dstacks("train", "--seeds=1,1")
+    assert twice.returncode == 2 and "lists a seed twice" in twice.stderr
+    mixed = dstacks("evaluate", "--seeds=0,1", f"--action_checkpoint={tmp_path}")
+    assert mixed.returncode == 2 and "cannot be combined" in mixed.stderr
