@@ -23,10 +23,16 @@ temperature 0.1 / 0.5 for MDP / POMDP, horizon 100), transformer reward and acti
 
 budget=cpu: the same conditioning (classifier-free guidance and temperature of the paper, return
 targets per dataset) at a CPU size: U-Net 32 x (1, 2, 4), K = 20 (epsilon prediction, as the
-paper), plan of CPU_HORIZON steps, transformers of width 64 (2 + 2 layers, FFN 256) over
-CPU_CONTEXT past + planned steps, Adam 1e-3 with EMA 0.99 every step from step 200, CPU_TRAIN_STEPS
-steps. Measured on the 2-core CPU (benchmarks/seeds.py; results/bench/budgets_cpu.json): see
-CPU_MINUTES.
+paper) replanning from the previous plan re-noised to 4 levels, plan of CPU_HORIZON steps,
+transformers of width 64 (2 + 2 layers, FFN 256) over CPU_CONTEXT past + planned steps, Adam 1e-3
+with EMA 0.99 every step from step 200, CPU_TRAIN_STEPS steps, 15 evaluation episodes of 1,000
+steps per seed. One cell = 3 seeds (--seeds 0,1,2). On the 2-core CPU, extrapolated by FLOPs
+from the quickstart's measured run (python -m benchmarks.budget_costs,
+results/bench/budgets_cpu.json; no gain assumed from training the seeds in one program): one
+seed trains at about 19 steps/s (0.42 x the quickstart's FLOPs per step; small programs run below
+their FLOP rate on a CPU, so likely slower), one cell about 7.7 min of training + 3.0 min of
+evaluation = about 11 minutes (hopper; walker2d and halfcheetah the same model, 17-dim
+observations: about the same).
 
 Data: data.name='<env>-<dataset>' is looked up in the data directory ($DSTACKS_DATA or
 ~/.dstacks/data, D4RL's file names accepted); locomotion datasets are not generated on demand
@@ -40,9 +46,9 @@ from dstacks_jax import paper_recipes
 CPU_HORIZON = 32
 CPU_CONTEXT = (8, 8)  # (context_history, context_future)
 CPU_TRAIN_STEPS = 3000
-# Minutes of one cell (3 seeds in one program: training + evaluation of 3 x 15 episodes of 1000
-# steps) on the 2-core CPU, and where the number comes from.
-CPU_MINUTES = None
+# Estimated minutes of one cell (3 seeds: training + evaluation of 3 x 15 episodes of 1000 steps)
+# on the 2-core CPU (the docstring says how they were obtained).
+CPU_MINUTES = 11
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
@@ -85,6 +91,9 @@ def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, context: tu
         stack[role].unet.update(unet)
         stack[role].diffusion.update(dict(num_steps=20, ddim_steps=10))
         stack[role].transformer.update(transformer)
+    # Replanning from the previous plan re-noised to 4 of the 20 levels: evaluation (1000-step
+    # episodes, a plan every step) is 5x cheaper in the observation module.
+    stack.observation.diffusion.warm_start_steps = 4
     stack.update(dict(obs_horizon=horizon, context_history=context[0],
                       context_future=context[1]))
     train = config.train

@@ -23,13 +23,19 @@ too: --config.data.path=/data/maze2d-umaze-sparse-v1.hdf5.
 budget=cpu: the quickstart's stack (experiments/quickstart.py: U-Net 32 x (1, 2, 4), K = 20 with
 x0-prediction, warm start from 4 levels, goal hold; transformers of width 64 over 4 past + 4
 planned steps; Adam 1e-3, EMA 0.99 every step), the plan shortened to CPU_HORIZON, trained
-CPU_TRAIN_STEPS steps on a dataset of CPU_DATASET_STEPS steps. Measured on the 2-core CPU
-(benchmarks/seeds.py, results/bench/seeds_in_one_program_quickstart_cpu.json and
-results/bench/budgets_cpu.json):
-  umaze (horizon 128): one seed alone 8.6 train steps/s (the quickstart's unloaded run,
-    results/quickstart_cpu.json: 3,500 steps in 426 s, 32 episodes evaluated in 44 s);
-  the seed-throughput gain of 3 seeds in one program and the medium / large step times are in
-  CPU_MINUTES below, with how each was obtained.
+CPU_TRAIN_STEPS steps on a generated dataset of CPU_DATASET_STEPS steps, 15 evaluation
+episodes per seed. One cell = 3 seeds (--seeds 0,1,2). On the 2-core CPU:
+  measured: the umaze stack alone trains at 8.2 steps/s (the quickstart's run on the idle
+    machine, results/quickstart_cpu.json: 3,500 steps in 426 s; 32 episodes in 44 s);
+  extrapolated by FLOPs from that run (python -m benchmarks.budget_costs,
+    results/bench/budgets_cpu.json; no gain assumed from training the seeds in one program):
+               horizon  train steps  steps/s (one seed)  train + evaluate one cell
+      umaze        128        1,500                 8.2   9.1 + 1.0 = about 10 minutes
+      medium       192        1,000                 5.6   8.9 + 3.0 = about 12 minutes
+      large        256        1,000                 4.3  11.7 + 5.2 = about 17 minutes
+  Small programs run below their FLOP rate on a CPU, so medium and large may take longer than
+  their FLOP share. 1,500 steps is less than the quickstart's 3,500 (which scored 105.7 +- 12.9
+  over 3 seeds): a CPU cell measures the method at a small budget, not the paper's numbers.
 """
 
 import ml_collections
@@ -38,11 +44,11 @@ from dstacks_jax import paper_recipes
 
 # budget=cpu, per maze. Horizons: multiples of 4 (the U-Net halves the length twice).
 CPU_HORIZON = {"umaze": 128, "medium": 192, "large": 256}
-CPU_TRAIN_STEPS = {"umaze": 3000, "medium": 3000, "large": 3000}
+CPU_TRAIN_STEPS = {"umaze": 1500, "medium": 1000, "large": 1000}
 CPU_DATASET_STEPS = {"umaze": 100_000, "medium": 200_000, "large": 400_000}
-# Minutes of one cell (3 seeds in one program: training + evaluation of 3 x 15 episodes) on the
-# 2-core CPU, and where the number comes from.
-CPU_MINUTES = {"umaze": None, "medium": None, "large": None}
+# Estimated minutes of one cell (3 seeds: training + evaluation of 3 x 15 episodes) on the 2-core
+# CPU (the docstring says how they were obtained).
+CPU_MINUTES = {"umaze": 10, "medium": 12, "large": 17}
 
 
 def get_config(arg: str = "umaze") -> ml_collections.ConfigDict:
