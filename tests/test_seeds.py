@@ -161,6 +161,10 @@ def _tiny_quickstart(data_dir):
     config.stack.reward.transformer.hidden = 16
     config.stack.action.transformer.hidden = 16
     config.eval.update(dict(num_episodes=3, max_steps=6))
+    # As in the other equivalence tests: with eps 1e-8, parameters whose gradient is zero in
+    # exact arithmetic turn float noise (which vmapping changes) into +-lr Adam updates.
+    for role in ("observation", "reward", "action"):
+        config.train[role].adam_eps = 1e-3
     return config
 
 
