@@ -14,7 +14,8 @@ up first (excluded from the timings); then the timed calls of all rows are INTER
 of each row per round, so that a machine whose load drifts (a shared CPU) slows every row alike:
 the ratios between rows are the robust numbers. The load average is recorded.
 
-    python -m benchmarks.seeds --seeds=1,2,4 --out=results/bench/seeds_in_one_program_quickstart_cpu.json
+    python -m benchmarks.seeds --seeds=1,2,4 \
+        --out=results/bench/seeds_in_one_program_quickstart_cpu.json
     python -m benchmarks.seeds --seeds=1 --modes=separate \\
         --experiments="experiments/quickstart.py;experiments/maze2d.py:medium,budget=cpu" --out=...
 """

@@ -186,7 +186,8 @@ def test_named_budgets():
         assert fields["observation"]["unet"]["dim"] == 32
         assert (cpu.env, cpu.eval, cpu.data.name) == (paper.env, paper.eval, paper.data.name)
         assert fields["goal_kind"] == paper_fields["goal_kind"] == "hindsight"
-    cpu, fields = parse_experiment(get_config("locomotion", "walker2d-medium,pomdp=true,budget=cpu"))
+    cpu, fields = parse_experiment(get_config("locomotion",
+                                              "walker2d-medium,pomdp=true,budget=cpu"))
     paper, paper_fields = parse_experiment(get_config("locomotion", "walker2d-medium,pomdp=true"))
     assert cpu.train.steps == locomotion.CPU_TRAIN_STEPS and cpu.eval == paper.eval
     assert fields["obs_horizon"] == locomotion.CPU_HORIZON
