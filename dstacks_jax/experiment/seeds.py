@@ -3,8 +3,8 @@
 A seed group trains in ONE jitted program (`dstacks_jax.loop.fit_seeds`: the fused step vmapped
 over the seeds) and evaluates in ONE batched rollout (`envs.make_sweep_evaluate` over the seeds'
 parameters: each seed's policy on its own episodes). Each seed writes its own work directory,
-WORKDIR/seed_<s>/, with what a run of that seed alone writes: config.json (its seed recorded), checkpoints/,
-metrics.jsonl, tensorboard/, learning_curves.png, eval.json and plots. Seed s takes the keys a
+WORKDIR/seed_<s>/, with what a run of that seed alone writes: config.json (its seed recorded),
+checkpoints/, metrics.jsonl, tensorboard/, learning_curves.png, eval.json and plots. Seed s takes the keys a
 run with `seed = s` takes (init key PRNGKey(s); the evaluation seed of the experiment), so its
 results equal that run's within float tolerance.
 """
