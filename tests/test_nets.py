@@ -420,7 +420,7 @@ def test_matmul_conv_transpose_equals_flax():
     np.testing.assert_allclose(np.asarray(actual), np.asarray(expected), atol=1e-5)
 
 
-@pytest.mark.parametrize("impl", ["matmul", "shift"])
+@pytest.mark.parametrize("impl", [pytest.param("matmul", marks=pytest.mark.slow), "shift"])
 def test_unet_conv_impls_share_parameters_and_function(impl):
     model, params, x, t, cond = _unet_setup(cond_dim=2, horizon=16, mults=(1, 2, 4))
     gemm = model.clone(conv_impl=impl)
@@ -583,7 +583,8 @@ def test_group_norm_equals_flax_with_its_gradients(shape):
         GroupNorm(num_groups=5).init(kp, x)
 
 
-@pytest.mark.parametrize("conv_impl", ["xla", "matmul", "shift"])
+@pytest.mark.parametrize("conv_impl", ["xla", pytest.param("matmul", marks=pytest.mark.slow),
+                                       pytest.param("shift", marks=pytest.mark.slow)])
 def test_unet_equals_the_flax_conv_and_group_norm_version(conv_impl, monkeypatch):
     """The U-Net's own Conv1d and GroupNorm (nets/conv.py, nets/group_norm.py) keep the
     parameters and initial values it had with flax's nn.Conv / nn.GroupNorm (checkpoints carry

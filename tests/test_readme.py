@@ -129,6 +129,7 @@ def test_every_documented_command_has_a_valid_config():
     """Each documented command's experiment file and argument build a config, its overrides name
     real keys, and run / train / evaluate configs pass the experiment parser (the runs
     themselves are the end-to-end tests' job)."""
+    from dstacks_jax.baselines.runner import is_baseline_config, parse_baseline
     from dstacks_jax.experiment.spec import load_experiment_config, parse_experiment
 
     commands = _documented_dstacks_commands()
@@ -150,7 +151,9 @@ def test_every_documented_command_has_a_valid_config():
                 for parent in parents:
                     node = node[parent]
                 assert leaf in node, f"{command}: no config key {key}"
-        if subcommand != "datagen":
+        if subcommand != "datagen" and is_baseline_config(config):
+            parse_baseline(config)
+        elif subcommand != "datagen":
             parse_experiment(config)
         else:
             assert config.generator in ("maze2d", "locomotion"), command

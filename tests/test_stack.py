@@ -15,8 +15,13 @@ from dstacks_jax.stack import DecisionStack
 from dstacks_jax.testing import tiny_dataset, tiny_module, tiny_stack_config, tiny_train_config
 from dstacks_jax.train import init_train_state, make_fused_step
 
-COMBINATIONS = list(itertools.product(REGISTRY["observation"], REGISTRY["reward"],
-                                      REGISTRY["action"]))
+# Four combinations put every module kind in every role at least once; they run in the quick
+# pass, the other fourteen in the slow pass (each compiles a whole stack: 20-80 s on 2 cores).
+QUICK_COMBINATIONS = {("diffusion", "mlp", "mlp"), ("transformer", "transformer", "transformer"),
+                      ("transformer", "diffusion", "mlp"), ("transformer", "mlp", "diffusion")}
+COMBINATIONS = [c if c in QUICK_COMBINATIONS else pytest.param(*c, marks=pytest.mark.slow)
+                for c in itertools.product(REGISTRY["observation"], REGISTRY["reward"],
+                                           REGISTRY["action"])]
 
 
 def _build(cfg):

@@ -247,6 +247,7 @@ def test_resume_refuses_a_different_stack(tmp_path, key):
         fit(other, cfg, tiny_dataset(other_cfg), key, str(tmp_path))
 
 
+@pytest.mark.slow
 def test_stack_from_three_module_checkpoints(tmp_path, key):
     """Modules trained in different runs combine into one stack that acts."""
     dirs = {}
