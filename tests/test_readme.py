@@ -137,7 +137,11 @@ def test_every_documented_command_has_a_valid_config():
     for command in commands:
         tokens = command.split()
         subcommand = tokens[1]
-        assert subcommand in ("run", "train", "evaluate", "datagen", "sweep", "export"), command
+        assert subcommand in ("run", "train", "evaluate", "datagen", "sweep", "export",
+                              "report"), command
+        if subcommand == "report":  # run directories, no experiment file
+            assert "--out" in command, command
+            continue
         if subcommand == "export":  # no experiment file: the checkpoint describes the stack
             assert "--workdir" in command and "--out" in command, command
             continue
