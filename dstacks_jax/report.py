@@ -92,7 +92,9 @@ def load_run(directory: str) -> dict:
             "score": float(score), "num_episodes": int(evaluation["num_episodes"]),
             "eval_seed": evaluation.get("eval_seed"), "step": evaluation.get("step"),
             "budget": budget_of(config), "device": evaluation.get("device"),
-            "versions": evaluation.get("versions")}
+            "versions": evaluation.get("versions"),
+            "left_fraction": evaluation.get("goal_reaching", {}).get("left_fraction"),
+            "arrived_fraction": evaluation.get("goal_reaching", {}).get("arrived_fraction")}
 
 
 def table_of(config: dict) -> str:
@@ -118,20 +120,43 @@ def dataset_of(config: dict) -> str:
     return name + "".join(f" [{t}]" for t in tags)
 
 
+BASELINE_NAMES = {"bc": "BC", "dt": "DT", "iql": "IQL", "cql": "CQL", "dd": "DD",
+                  "diffuser": "Diffuser"}
+
+
 def method_of(config: dict) -> str:
+    """A baseline's name (BC, DD, ...), or a stack's module kinds observation/reward/action
+    ("-" for an unused reward module) with its goal schedule in brackets: [progressive] (more
+    goal-inpainted plan positions as the episode goes on), [goal hold] (the plan pinned to the
+    goal once within its radius)."""
     stack = config.get("stack", {})
     if not stack:
-        return "unknown"
+        method = config.get("method")
+        return BASELINE_NAMES.get(method, method) if method else "unknown"
     reward = stack["reward"]["kind"] if stack.get("use_reward", True) else "-"
-    return f"{stack['observation']['kind']}/{reward}/{stack['action']['kind']}"
+    label = f"{stack['observation']['kind']}/{reward}/{stack['action']['kind']}"
+    tags = []
+    if stack.get("goal_inpaint") and stack.get("progressive_goal_rate", 0.0) > 0.0:
+        tags.append("progressive")
+    if stack.get("goal_inpaint") and stack.get("goal_hold_radius", 0.0) > 0.0:
+        tags.append("goal hold")
+    if stack.get("ordering", "sra") != "sra":
+        tags.append(f"order {stack['ordering'].upper()}")
+    return label + (f" [{', '.join(tags)}]" if tags else "")
 
 
 def budget_of(config: dict) -> str:
+    """Optimiser steps x batch size and, for diffusion models, the U-Net's size."""
     train, stack = config.get("train", {}), config.get("stack", {})
-    text = f"{train.get('steps')} steps x batch {train.get('batch_size')}"
-    observation = stack.get("observation", {})
-    if observation.get("kind") == "diffusion":
-        unet = observation.get("unet", {})
+    if not stack:
+        method = config.get("method_config", {})
+        text = f"{train.get('steps')} steps x batch {method.get('batch_size')}"
+        unet = method.get("unet")
+    else:
+        text = f"{train.get('steps')} steps x batch {train.get('batch_size')}"
+        observation = stack.get("observation", {})
+        unet = observation.get("unet") if observation.get("kind") == "diffusion" else None
+    if unet:
         text += f", U-Net {unet.get('dim')}x{tuple(unet.get('dim_mults', ()))}"
     return text
 
@@ -168,6 +193,8 @@ def group_runs(runs: Iterable[dict]) -> list[dict]:
             "budget": sorted({r["budget"] for r in members}),
             "devices": sorted({r["device"] for r in members if r["device"]}),
             "versions": _distinct([r["versions"] for r in members if r["versions"]]),
+            "arrived_fraction": _mean_or_none([r.get("arrived_fraction") for r in members]),
+            "left_fraction": _mean_or_none([r.get("left_fraction") for r in members]),
             "dirs": [r["dir"] for r in members]})
     order = {t: i for i, t in enumerate(TABLE_ORDER)}
     rows.sort(key=lambda r: (order.get(r["table"], len(order)), r["table"], r["dataset"],
@@ -222,6 +249,12 @@ def write_report(paths: Sequence[str], out_dir: str, plots: bool = True) -> dict
             fig = plot_score_bars(bars, title=f"{table}: mean +- s.e. across seeds")
             fig.savefig(os.path.join(out_dir, f"{table}.png"), dpi=100)
     return record
+
+
+def _mean_or_none(values: Sequence[float | None]) -> float | None:
+    """The mean of the values that are set (Maze2D goal statistics); None if none is."""
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present else None
 
 
 def _tables(rows: Sequence[dict]) -> list[str]:

@@ -109,3 +109,31 @@ def test_episode_lengths_in_evaluation():
                        return_trajectories=True)
         np.testing.assert_array_equal(res.lengths, [length, length])
         assert res.trajectories.observations.shape == (2, length, 4)
+
+
+def test_goal_reaching_counts_arrival_and_leaving():
+    from dstacks_jax.envs.maze2d import goal_reaching
+
+    goal = np.array([3.0, 1.0])
+    far, near = np.array([1.0, 1.0]), goal + np.array([0.3, 0.0])
+    # episode 0 arrives at step 2 and stays; 1 arrives at step 1 and leaves at step 3;
+    # 2 never arrives; 3 arrives only after its length (5 of 6 steps valid): not counted.
+    xy = np.array([[far, far, near, near, near, near],
+                   [far, near, near, far, near, near],
+                   [far, far, far, far, far, far],
+                   [far, far, far, far, far, near]])
+    stats = goal_reaching(xy, np.tile(goal, (4, 1)), np.array([6, 6, 6, 5]))
+    assert stats["first_arrival_step"] == [2, 1, None, None]
+    assert stats["left_after_arrival"] == [False, True, False, False]
+    assert stats["steps_in_goal"] == [4, 4, 0, 0]
+    assert stats["arrived_fraction"] == 0.5
+    assert stats["left_fraction"] == 0.5
+    assert stats["first_arrival_step_mean"] == 1.5
+
+
+def test_goal_reaching_without_arrivals_reports_none():
+    from dstacks_jax.envs.maze2d import goal_reaching
+
+    stats = goal_reaching(np.zeros((2, 3, 2)), np.full((2, 2), 5.0), np.array([3, 3]))
+    assert stats["arrived_fraction"] == 0.0
+    assert stats["left_fraction"] is None and stats["first_arrival_step_mean"] is None

@@ -292,6 +292,8 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
     from dstacks_jax.envs import plots
     from dstacks_jax.envs.evaluate import make_evaluate
     from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
+    from dstacks_jax.experiment.evaluation import maze2d_goal_reaching
+    from dstacks_jax.report import library_versions
 
     stack_view = experiment.as_experiment()
     env = make_experiment_env(stack_view)
@@ -312,7 +314,9 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
         "scores": [float(s) for s in result.scores],
         "score_mean": result.score_mean, "score_stderr": result.score_stderr,
         "return_mean": float(np.mean(result.returns)),
+        "versions": library_versions(),
     }
+    report.update(maze2d_goal_reaching(name, result))
     if workdir is None:
         return report
     os.makedirs(workdir, exist_ok=True)

@@ -104,6 +104,36 @@ def maze_reward(xy: jax.Array, goal: jax.Array, reward_type: str) -> jax.Array:
     return jnp.exp(-dist)
 
 
+def goal_reaching(xy: np.ndarray, goals: np.ndarray, lengths: np.ndarray,
+                  radius: float = GOAL_RADIUS) -> dict:
+    """Arrival and detour statistics of Maze2D rollouts (host-side, for eval.json).
+
+    xy: [N, T, 2] positions, goals: [N, 2], lengths: [N] valid steps per episode. An episode
+    arrives at its first step within `radius` of the goal (the sparse reward's radius); it
+    *leaves* if a later step of the episode is outside the radius again: the detour of the paper's
+    appendix, where a plan from the goal to the goal wanders off. Fractions are None when no
+    episode (for left_fraction: no arrived episode) counts.
+    """
+    xy, goals = np.asarray(xy, np.float64), np.asarray(goals, np.float64)
+    lengths = np.asarray(lengths)
+    steps = np.arange(xy.shape[1])[None, :]
+    valid = steps < lengths[:, None]
+    inside = (np.linalg.norm(xy - goals[:, None, :], axis=-1) <= radius) & valid
+    arrived = inside.any(axis=1)
+    first = np.where(arrived, np.argmax(inside, axis=1), -1)
+    left = arrived & (valid & ~inside & (steps > first[:, None])).any(axis=1)
+    count = len(arrived)
+    return {
+        "radius": float(radius),
+        "arrived_fraction": float(arrived.mean()) if count else None,
+        "left_fraction": float(left[arrived].mean()) if arrived.any() else None,
+        "first_arrival_step_mean": float(first[arrived].mean()) if arrived.any() else None,
+        "first_arrival_step": [int(f) if a else None for f, a in zip(first, arrived)],
+        "left_after_arrival": [bool(v) for v in left],
+        "steps_in_goal": [int(v) for v in inside.sum(axis=1)],
+    }
+
+
 class Maze2D(MujocoEnv):
     """One Maze2D task. maze: "umaze" | "medium" | "large"."""
 

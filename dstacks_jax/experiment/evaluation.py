@@ -65,7 +65,7 @@ def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
     from dstacks_jax.report import library_versions
 
     ecfg = experiment.eval
-    return {
+    report = {
         "env": env_name_for(experiment), "scored_as": scored_as, "step": step,
         "seed": experiment.seed, "num_episodes": ecfg.num_episodes,
         "eval_seed": ecfg.seed, "backend": result.backend,
@@ -77,6 +77,20 @@ def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
         "score_mean": result.score_mean, "score_stderr": result.score_stderr,
         "return_mean": float(np.mean(result.returns)),
     }
+    report.update(maze2d_goal_reaching(report["env"], result))
+    return report
+
+
+def maze2d_goal_reaching(env_name: str, result) -> dict:
+    """{"goal_reaching": ...} (envs.maze2d.goal_reaching) for a Maze2D rollout that kept its
+    trajectories, else {}."""
+    if not env_name.startswith("maze2d") or result.trajectories is None:
+        return {}
+    from dstacks_jax.envs.maze2d import goal_reaching
+
+    traj = result.trajectories
+    return {"goal_reaching": goal_reaching(np.asarray(traj.observations[..., :2]),
+                                           np.asarray(traj.goals), np.asarray(result.lengths))}
 
 
 def write_evaluation(workdir: str, experiment: ExperimentConfig, result, report: dict) -> None:

@@ -1,0 +1,102 @@
+"""tools/reproduction_tables.py: cells from run directories, the claims' verdicts, up-to-date
+committed tables."""
+
+import json
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tools"))
+
+import reproduction_tables as rt  # noqa: E402
+
+
+def _stack_config(progressive: float, hold: float) -> dict:
+    module = lambda kind: {"kind": kind, "unet": {"dim": 32, "dim_mults": [1, 2, 4]}}
+    return {"stack": {"observation": module("diffusion"), "reward": module("transformer"),
+                      "action": module("transformer"), "use_reward": True, "goal_inpaint": True,
+                      "progressive_goal_rate": progressive, "goal_hold_radius": hold},
+            "train": {"steps": 1500, "batch_size": 32},
+            "data": {"name": "maze2d-umaze"}, "env": {"name": "maze2d-umaze"}}
+
+
+def _write_run(path: str, config: dict, seed: int, score: float, left: float | None) -> None:
+    os.makedirs(path)
+    with open(os.path.join(path, "config.json"), "w") as f:
+        json.dump(dict(config, seed=seed), f)
+    evaluation = {"score_mean": score, "num_episodes": 15, "eval_seed": 1000, "device": "cpu",
+                  "versions": {"jax": "0.10.2"}}
+    if left is not None:
+        evaluation["goal_reaching"] = {"arrived_fraction": 1.0, "left_fraction": left}
+    with open(os.path.join(path, "eval.json"), "w") as f:
+        json.dump(evaluation, f)
+
+
+def _cells(tmp_path, scores: dict[str, tuple[list[float], float | None]]) -> str:
+    runs = tmp_path / "runs"
+    configs = {"stack": _stack_config(0.1, 0.5),
+               "stack_progressive_only": _stack_config(0.1, 0.0),
+               "stack_no_goal_schedule": _stack_config(0.0, 0.0),
+               "bc": {"method": "bc", "method_config": {"batch_size": 256},
+                      "train": {"steps": 1500}, "data": {"name": "maze2d-umaze"},
+                      "env": {"name": "maze2d-umaze"}}}
+    for key, (values, left) in scores.items():
+        for seed, value in enumerate(values):
+            _write_run(str(runs / "maze2d" / "maze2d-umaze" / key / f"seed_{seed}"),
+                       configs[key], seed, value, left)
+    return str(runs)
+
+
+def _claims(record: dict) -> dict:
+    return {c["claim"]: c["status"] for c in record["claims"]}
+
+
+def test_claims_held_and_not_held(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5),
+                             "stack_no_goal_schedule": ([60.0, 70.0, 80.0], 0.6),
+                             "bc": ([60.0, 62.0, 64.0], 0.2)})
+    table = rt.TABLES[0]
+    text, record = rt.render(table, rt.table_cells(table, runs))
+    claims = _claims(record)
+    assert claims["Decision Stacks beats BC on every dataset"] == "held"
+    assert claims["progressive conditioning removes the Maze2D detour"] == "did not hold"
+    assert claims["goal hold (ours) removes the Maze2D detour"] == "held"
+    assert "| maze2d-umaze | 100.0 +- 5.8 | 80.0 +- 5.8 | 70.0 +- 5.8 | 62.0 +- 1.2 |" in text
+    assert "not run" not in text.split("## The paper's claims")[0]
+
+
+def test_claim_fails_when_bc_wins_and_missing_columns_are_not_run(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([50.0, 55.0], 0.0), "bc": ([60.0, 62.0], None)})
+    table = rt.TABLES[0]
+    _, record = rt.render(table, rt.table_cells(table, runs))
+    claims = _claims(record)
+    assert claims["Decision Stacks beats BC on every dataset"] == "did not hold"
+    assert claims["progressive conditioning removes the Maze2D detour"] == "not run"
+
+
+def test_collect_copies_small_files_only(tmp_path):
+    work = tmp_path / "work"
+    seed_dir = work / "maze2d" / "maze2d-umaze" / "bc" / "seed_0"
+    _write_run(str(seed_dir), {"method": "bc", "env": {"name": "maze2d-umaze"},
+                               "data": {"name": "maze2d-umaze"}}, 0, 60.0, None)
+    (seed_dir / "checkpoints").mkdir()
+    (seed_dir / "metrics.jsonl").write_text("{}\n")
+    unfinished = work / "maze2d" / "maze2d-umaze" / "dd" / "seed_0"
+    unfinished.mkdir(parents=True)
+    runs = tmp_path / "runs"
+    copied = rt.collect(str(work), str(runs))
+    assert copied == [str(runs / "maze2d" / "maze2d-umaze" / "bc")]
+    assert sorted(os.listdir(runs / "maze2d" / "maze2d-umaze" / "bc" / "seed_0")) == [
+        "config.json", "eval.json", "metrics.jsonl"]
+    cell = json.loads((runs / "maze2d" / "maze2d-umaze" / "bc" / "cell.json").read_text())
+    assert "experiments/baselines.py:bc,maze2d-umaze,budget=cpu" in cell["command"]
+
+
+def test_committed_tables_are_up_to_date():
+    runs_dir = os.path.join(ROOT, rt.RUNS_DIR)
+    if not os.path.isdir(runs_dir):
+        pytest.skip("no committed reproduction runs")
+    assert rt.check(runs_dir, os.path.join(ROOT, rt.OUT_DIR)) == []

@@ -1,0 +1,396 @@
+"""Builds results/reproduction/: the paper's tables at a stated budget, from committed runs.
+
+    python tools/reproduction_tables.py --collect WORK_ROOT   # copy finished runs' small files in
+    python tools/reproduction_tables.py                       # rewrite the tables from them
+    python tools/reproduction_tables.py --check               # exit 1 if a table is out of date
+
+Each table cell is a folder of run directories, one per training seed:
+
+    results/reproduction/runs/<table>/<dataset>/<column>/seed_<s>/{config.json, eval.json,
+                                                                   metrics.jsonl}
+
+(a multi-seed `dstacks run --seeds` work dir has exactly this layout, and each baseline seed is
+run into its own seed_<s>/). `--collect` copies those three files of every finished run under
+WORK_ROOT/<dataset>/<column>/ (checkpoints and logs stay behind) and records where they came from
+in the cell's cell.json. Per table the tool writes <table>.md (the header gives the budget, the
+devices, the library versions and the commands that regenerate every column), <table>.json and
+<table>.png, and marks each of the paper's claims that the table can test "held" or "did not
+hold" with the numbers (dstacks_jax.report gives the per-cell mean and standard error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import shutil
+import sys
+from typing import Callable, Sequence
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from dstacks_jax import report  # noqa: E402
+
+OUT_DIR = os.path.join("results", "reproduction")
+RUNS_DIR = os.path.join(OUT_DIR, "runs")
+RUN_FILES = ("config.json", "eval.json", "metrics.jsonl")
+CELL_FILE = "cell.json"
+# A Maze2D plan "removes the detour" when at most this fraction of the episodes that reached the
+# goal left its radius again afterwards.
+DETOUR_FREE_LEFT_FRACTION = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class Column:
+    key: str        # folder name of the cell
+    label: str      # column header
+    command: str    # regenerates one cell: {dataset}, {arg} (the experiment file's argument), {root}
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    text: str
+    check: Callable[[dict], tuple[str, str]]  # cells -> ("held" | "did not hold" | "not run", why)
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    budget: str
+    datasets: tuple[str, ...]
+    columns: tuple[Column, ...]
+    claims: tuple[Claim, ...]
+    arg: Callable[[str], str]  # dataset -> the experiment file's argument
+
+
+def _fmt(cell: dict | None) -> str:
+    if cell is None:
+        return "not run"
+    err = "n/a" if cell["score_stderr"] is None else f"{cell['score_stderr']:.1f}"
+    return f"{cell['score_mean']:.1f} +- {err}"
+
+
+def _pairs(cells: dict, a: str, b: str) -> list[tuple[str, dict, dict]]:
+    datasets = sorted({d for d, _ in cells})
+    return [(d, cells[(d, a)], cells[(d, b)]) for d in datasets
+            if (d, a) in cells and (d, b) in cells]
+
+
+def beats_everywhere(a: str, b: str, names: dict) -> Callable[[dict], tuple[str, str]]:
+    def check(cells):
+        pairs = _pairs(cells, a, b)
+        if not pairs:
+            return "not run", f"no dataset has both {names[a]} and {names[b]}"
+        status = "held" if all(x["score_mean"] > y["score_mean"] for _, x, y in pairs) \
+            else "did not hold"
+        return status, "; ".join(f"{d}: {_fmt(x)} vs {_fmt(y)}" for d, x, y in pairs)
+    return check
+
+
+def average_at_least(a: str, b: str, names: dict) -> Callable[[dict], tuple[str, str]]:
+    def check(cells):
+        pairs = _pairs(cells, a, b)
+        if not pairs:
+            return "not run", f"no dataset has both {names[a]} and {names[b]}"
+        mean_a = sum(x["score_mean"] for _, x, _ in pairs) / len(pairs)
+        mean_b = sum(y["score_mean"] for _, _, y in pairs) / len(pairs)
+        status = "held" if mean_a >= mean_b else "did not hold"
+        return status, (f"average over {', '.join(d for d, _, _ in pairs)}: "
+                        f"{mean_a:.1f} vs {mean_b:.1f}")
+    return check
+
+
+def best_average(a: str, others: Sequence[str], names: dict) -> Callable[[dict], tuple[str, str]]:
+    def check(cells):
+        datasets = sorted({d for d, _ in cells})
+        keys = [a] + [k for k in others
+                      if any((d, k) in cells for d in datasets)]
+        common = [d for d in datasets if all((d, k) in cells for k in keys)]
+        if not common or len(keys) < 2:
+            return "not run", "no dataset has the stack and another method"
+        means = {k: sum(cells[(d, k)]["score_mean"] for d in common) / len(common) for k in keys}
+        best = max(means, key=means.get)
+        status = "held" if best == a else "did not hold"
+        return status, (f"average over {', '.join(common)}: " + ", ".join(
+            f"{names[k]} {v:.1f}" for k, v in sorted(means.items(), key=lambda kv: -kv[1])))
+    return check
+
+
+def removes_detour(with_key: str, without_key: str,
+                   names: dict) -> Callable[[dict], tuple[str, str]]:
+    def check(cells):
+        pairs = [(d, x, y) for d, x, y in _pairs(cells, with_key, without_key)
+                 if x["left_fraction"] is not None and y["left_fraction"] is not None]
+        if not pairs:
+            return "not run", (f"no maze has both {names[with_key]} and {names[without_key]} "
+                               f"with goal statistics")
+        held = all(x["left_fraction"] <= DETOUR_FREE_LEFT_FRACTION
+                   and x["left_fraction"] < y["left_fraction"] for _, x, y in pairs)
+        return ("held" if held else "did not hold"), "; ".join(
+            f"{d}: left the goal after arriving in {x['left_fraction']:.0%} of arrived episodes "
+            f"with it vs {y['left_fraction']:.0%} without" for d, x, y in pairs)
+    return check
+
+
+MAZE2D_COLUMNS = (
+    Column("stack", "DS (progressive + goal hold)",
+           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+           "--workdir {root}/{dataset}/stack"),
+    Column("stack_progressive_only", "DS (progressive: the paper's)",
+           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+           "--config.stack.goal_hold_radius=0.0 --workdir {root}/{dataset}/stack_progressive_only"),
+    Column("stack_no_goal_schedule", "DS (no progressive, no hold)",
+           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+           "--config.stack.goal_hold_radius=0.0 --config.stack.progressive_goal_rate=0.0 "
+           "--workdir {root}/{dataset}/stack_no_goal_schedule"),
+    Column("dd", "DD", "for s in 0 1 2; do dstacks run --config experiments/baselines.py:dd,"
+           "{dataset},budget=cpu --config.seed=$s --workdir {root}/{dataset}/dd/seed_$s; done"),
+    Column("diffuser", "Diffuser", "for s in 0 1 2; do dstacks run --config "
+           "experiments/baselines.py:diffuser,{dataset},budget=cpu --config.seed=$s "
+           "--workdir {root}/{dataset}/diffuser/seed_$s; done"),
+    Column("bc", "BC", "for s in 0 1 2; do dstacks run --config experiments/baselines.py:bc,"
+           "{dataset},budget=cpu --config.seed=$s --workdir {root}/{dataset}/bc/seed_$s; done"),
+)
+_MAZE_NAMES = {c.key: c.label for c in MAZE2D_COLUMNS}
+
+LOCOMOTION_COLUMNS = (
+    Column("stack", "DS", "dstacks run --config experiments/locomotion.py:{arg},budget=cpu "
+           "--seeds 0,1,2 --workdir {root}/{dataset}/stack"),
+    Column("stack_no_reward", "DS (no reward module)",
+           "dstacks run --config experiments/locomotion.py:{arg},budget=cpu --seeds 0,1,2 "
+           "--config.stack.use_reward=false --workdir {root}/{dataset}/stack_no_reward"),
+) + tuple(
+    Column(m, report.BASELINE_NAMES[m], f"for s in 0 1 2; do dstacks run --config "
+           f"experiments/baselines.py:{m},{{arg}},budget=cpu --config.seed=$s "
+           f"--workdir {{root}}/{{dataset}}/{m}/seed_$s; done")
+    for m in ("dd", "diffuser", "dt", "iql", "cql", "bc"))
+_LOCO_NAMES = {c.key: c.label for c in LOCOMOTION_COLUMNS}
+_LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")
+                             for d in ("medium", "medium-replay", "medium-expert"))
+
+TABLES = (
+    Table("maze2d", "Maze2D, single goal (the paper's Table 1)",
+          "budget=cpu of experiments/maze2d.py for every method: the same generated dataset, the "
+          "same optimiser steps, U-Nets of dim 32 x (1, 2, 4) for the diffusion methods, 3 "
+          "training seeds x 15 evaluation episodes per cell",
+          ("maze2d-umaze", "maze2d-medium", "maze2d-large"), MAZE2D_COLUMNS,
+          (Claim("Decision Stacks beats BC on every dataset",
+                 beats_everywhere("stack", "bc", _MAZE_NAMES)),
+           Claim("progressive conditioning removes the Maze2D detour",
+                 removes_detour("stack_progressive_only", "stack_no_goal_schedule", _MAZE_NAMES)),
+           Claim("goal hold (ours) removes the Maze2D detour",
+                 removes_detour("stack", "stack_no_goal_schedule", _MAZE_NAMES))),
+          arg=lambda dataset: dataset.split("-", 1)[1]),
+    Table("locomotion-mdp", "Locomotion, MDP (the paper's Table 2)",
+          "budget=cpu of experiments/locomotion.py for every method: the same dataset, the same "
+          "optimiser steps, U-Nets of dim 32 x (1, 2, 4) for the diffusion methods, 3 training "
+          "seeds x 15 evaluation episodes per cell",
+          _LOCOMOTION_DATASETS, LOCOMOTION_COLUMNS,
+          (Claim("Decision Stacks beats BC on every dataset",
+                 beats_everywhere("stack", "bc", _LOCO_NAMES)),
+           Claim("Decision Stacks is at least DD on the MDP average",
+                 average_at_least("stack", "dd", _LOCO_NAMES)),
+           Claim("reward modelling helps", average_at_least("stack", "stack_no_reward",
+                                                            _LOCO_NAMES))),
+          arg=lambda dataset: dataset),
+    Table("locomotion-pomdp", "Locomotion, POMDP: the last two velocity dims hidden (Table 3)",
+          "as locomotion-mdp, with pomdp=true for every method", _LOCOMOTION_DATASETS,
+          LOCOMOTION_COLUMNS,
+          (Claim("Decision Stacks beats BC on every dataset",
+                 beats_everywhere("stack", "bc", _LOCO_NAMES)),
+           Claim("Decision Stacks is best on the POMDP average",
+                 best_average("stack", [c.key for c in LOCOMOTION_COLUMNS
+                                        if not c.key.startswith("stack")], _LOCO_NAMES))),
+          arg=lambda dataset: f"{dataset},pomdp=true"),
+)
+
+
+def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> list[str]:
+    """Copies RUN_FILES of every finished run (eval.json present) under
+    work_root/<table>/<dataset>/<column>/seed_<s>/ into runs_dir with the same layout; returns the
+    cells copied."""
+    copied = []
+    for table in tables:
+        for dataset in table.datasets:
+            for column in table.columns:
+                source = os.path.join(work_root, table.name, dataset, column.key)
+                seeds = sorted(d for d in os.listdir(source) if d.startswith("seed_")
+                               and os.path.exists(os.path.join(source, d, "eval.json"))) \
+                    if os.path.isdir(source) else []
+                if not seeds:
+                    continue
+                target = os.path.join(runs_dir, table.name, dataset, column.key)
+                if os.path.isdir(target):
+                    shutil.rmtree(target)
+                for seed in seeds:
+                    os.makedirs(os.path.join(target, seed))
+                    for name in RUN_FILES:
+                        path = os.path.join(source, seed, name)
+                        if os.path.exists(path):
+                            shutil.copy2(path, os.path.join(target, seed, name))
+                command = column.command.format(dataset=dataset, arg=table.arg(dataset),
+                                                root=f"WORK/{table.name}")
+                with open(os.path.join(target, CELL_FILE), "w") as f:
+                    json.dump({"command": command, "seeds": seeds,
+                               "collected_utc": datetime.datetime.now(datetime.timezone.utc)
+                               .strftime("%Y-%m-%dT%H:%M:%SZ"),
+                               "host_cpu_count": os.cpu_count()}, f, indent=2)
+                copied.append(target)
+    return copied
+
+
+def table_cells(table: Table, runs_dir: str) -> dict:
+    """{(dataset, column key): report row} of the cells present."""
+    cells = {}
+    for dataset in table.datasets:
+        for column in table.columns:
+            path = os.path.join(runs_dir, table.name, dataset, column.key)
+            if not os.path.isdir(path):
+                continue
+            rows = report.group_runs(report.load_run(d) for d in report.find_runs([path]))
+            if len(rows) != 1:
+                raise report.ReportError(f"{path}: expected one method and dataset, found "
+                                         f"{[(r['dataset'], r['method']) for r in rows]}")
+            row = rows[0]
+            row["dirs"] = [os.path.relpath(d, runs_dir) for d in row["dirs"]]
+            cells[(dataset, column.key)] = row
+    return cells
+
+
+def render(table: Table, cells: dict) -> tuple[str, dict]:
+    """(markdown, JSON record) of one table."""
+    datasets = [d for d in table.datasets if any((d, c.key) in cells for c in table.columns)]
+    columns = [c for c in table.columns if any((d, c.key) in cells for d in table.datasets)]
+    claims = [(claim.text, *claim.check(cells)) for claim in table.claims]
+    rows = list(cells.values())
+    budgets = sorted({b for r in rows for b in r["budget"]})
+    devices = sorted({d for r in rows for d in r["devices"]})
+    versions = report._distinct([v for r in rows for v in r["versions"]])
+    lines = [f"# {table.title}", "",
+             "Generated by `python tools/reproduction_tables.py` from the run directories under "
+             f"`{RUNS_DIR}/{table.name}/` (config.json, eval.json, metrics.jsonl per seed).", "",
+             f"- Budget: {table.budget}.",
+             "- Steps and model size per cell: " + "; ".join(budgets) + ".",
+             f"- Device: {', '.join(devices) or 'n/a'}.",
+             "- Library versions: " + "; ".join(", ".join(f"{k} {v}" for k, v in sorted(e.items()))
+                                                for e in versions) + ".",
+             "- Score: D4RL normalised score, mean +- standard error across training seeds (each "
+             "seed's score is the mean over its evaluation episodes).", ""]
+    if not datasets:
+        lines += ["No cell has been run yet.", ""]
+    else:
+        lines += ["| dataset | " + " | ".join(c.label for c in columns) + " |",
+                  "|---|" + "---|" * len(columns)]
+        for d in datasets:
+            lines.append(f"| {d} | " + " | ".join(_fmt(cells.get((d, c.key))) for c in columns)
+                         + " |")
+        lines.append("")
+        if any(r["left_fraction"] is not None for r in rows):
+            lines += ["Goal reaching (Maze2D; mean across seeds): episodes that reached the goal "
+                      "/ of those, episodes that left its radius again (the detour).", "",
+                      "| dataset | " + " | ".join(c.label for c in columns) + " |",
+                      "|---|" + "---|" * len(columns)]
+            for d in datasets:
+                entries = []
+                for c in columns:
+                    cell = cells.get((d, c.key))
+                    if cell is None or cell["arrived_fraction"] is None:
+                        entries.append("n/a")
+                    else:
+                        left = cell["left_fraction"]
+                        entries.append(f"{cell['arrived_fraction']:.0%} / "
+                                       + ("n/a" if left is None else f"{left:.0%}"))
+                lines.append(f"| {d} | " + " | ".join(entries) + " |")
+            lines.append("")
+    lines += ["## The paper's claims at this budget", ""]
+    lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
+    lines += ["", "## Commands", "",
+              "Each cell, with WORK a scratch folder (then `--collect WORK`):", "", "```bash"]
+    for c in table.columns:
+        lines.append(c.command.format(dataset="DATASET", arg="ARG",
+                                      root=f"WORK/{table.name}"))
+    lines += ["```", "",
+              "DATASET is the row's name; ARG is the experiment file's argument for it"
+              + {"maze2d": " (umaze, medium, large)", "locomotion-mdp": " (the dataset name)",
+                 "locomotion-pomdp": " (the dataset name followed by ,pomdp=true)"}
+              .get(table.name, "") + ".", ""]
+    record = {"table": table.name, "title": table.title, "budget": table.budget,
+              "cells": [dict(column=k, **v) for (_, k), v in sorted(cells.items())],
+              "claims": [{"claim": t, "status": s, "evidence": w} for t, s, w in claims]}
+    return "\n".join(lines), record
+
+
+def build(runs_dir: str, out_dir: str, plots: bool = True,
+          tables: Sequence[Table] = TABLES) -> dict[str, str]:
+    """Writes out_dir/<table>.md / .json (and .png) for every table with at least one cell;
+    returns {path: content} of the text files."""
+    written = {}
+    for table in tables:
+        cells = table_cells(table, runs_dir)
+        if not cells:
+            continue
+        text, record = render(table, cells)
+        written[os.path.join(out_dir, f"{table.name}.md")] = text
+        written[os.path.join(out_dir, f"{table.name}.json")] = json.dumps(
+            record, indent=2, allow_nan=False) + "\n"
+        if plots:
+            from dstacks_jax.envs.plots import plot_score_bars
+
+            names = {c.key: c.label for c in table.columns}
+            bars = {f"{d}\n{names[k]}": (v["score_mean"], v["score_stderr"] or 0.0)
+                    for (d, k), v in cells.items()}
+            fig = plot_score_bars(bars, title=f"{table.title}: mean +- s.e. across seeds")
+            os.makedirs(out_dir, exist_ok=True)
+            fig.savefig(os.path.join(out_dir, f"{table.name}.png"), dpi=100)
+    for path, content in written.items():
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(content)
+    return written
+
+
+def check(runs_dir: str, out_dir: str) -> list[str]:
+    """The committed tables that differ from what `build` would write."""
+    stale = []
+    for table in TABLES:
+        cells = table_cells(table, runs_dir)
+        if not cells:
+            continue
+        text, record = render(table, cells)
+        expected = {f"{table.name}.md": text,
+                    f"{table.name}.json": json.dumps(record, indent=2, allow_nan=False) + "\n"}
+        for name, content in expected.items():
+            path = os.path.join(out_dir, name)
+            if not os.path.exists(path) or open(path).read() != content:
+                stale.append(path)
+    return stale
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--collect", metavar="WORK_ROOT",
+                        help="first copy the finished runs under WORK_ROOT/<table>/ in")
+    parser.add_argument("--check", action="store_true", help="exit 1 if a table is out of date")
+    parser.add_argument("--root", default=ROOT, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    runs_dir, out_dir = (os.path.join(args.root, p) for p in (RUNS_DIR, OUT_DIR))
+    if args.check:
+        stale = check(runs_dir, out_dir)
+        for path in stale:
+            print(f"out of date: {path} (run python tools/reproduction_tables.py)")
+        return 1 if stale else 0
+    if args.collect:
+        for cell in collect(args.collect, runs_dir):
+            print(f"collected {os.path.relpath(cell, args.root)}")
+    for path in build(runs_dir, out_dir):
+        print(f"wrote {os.path.relpath(path, args.root)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
