@@ -13,11 +13,19 @@ settings are never scaled, so a budget run trains the paper's model for less tim
 inside the config argument because the strict experiment parser rejects extra top-level keys:
 
     dstacks run --config experiments/locomotion.py:hopper-medium,budget=0.01
+
+The named budgets: `budget=paper` (= 1.0) and `budget=cpu`, a smaller model and run sized for
+one table cell on a 2-core CPU. The cpu budget's numbers (per Maze2D layout and for locomotion:
+plan horizon, train steps, dataset size; the CPU U-Net, number of diffusion levels and short-run
+optimiser) are the CPU_* constants below, read by experiments/maze2d.py and
+experiments/locomotion.py (the stack) and by experiments/baselines.py (the baselines' cpu budget),
+so every method of a CPU table trains the same number of steps on the same data at the same
+model-size class.
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import ml_collections
 
@@ -66,6 +74,58 @@ BATCH_SIZE = 32
 # the paper appendix's 3e-4. Adam, no gradient clipping, EMA 0.995 every 10 steps.
 LEARNING_RATE = {"observation": 2e-4, "reward": 3e-4, "action": 3e-4}
 EVAL_EPISODES = 15
+
+# ---------------------------------------------------------------------------------------------
+# budget=cpu: one table cell (3 training seeds x 15 evaluation episodes) on a 2-core CPU (ours;
+# the step times and minutes behind these sizes: the docstrings of experiments/maze2d.py and
+# experiments/locomotion.py).
+
+# Per Maze2D layout. Horizons: multiples of 4 (the CPU U-Net halves the length twice).
+MAZE2D_CPU_HORIZON = {"umaze": 128, "medium": 192, "large": 256}
+MAZE2D_CPU_TRAIN_STEPS = {"umaze": 1500, "medium": 1000, "large": 1000}
+MAZE2D_CPU_DATASET_STEPS = {"umaze": 100_000, "medium": 200_000, "large": 400_000}
+# Locomotion (every env and dataset; the datasets are used whole).
+LOCOMOTION_CPU_HORIZON = 32
+LOCOMOTION_CPU_CONTEXT = (8, 8)  # (context_history, context_future)
+LOCOMOTION_CPU_TRAIN_STEPS = 3000
+# The CPU model: the quickstart's U-Net (experiments/quickstart.py) and K = 20 levels.
+CPU_UNET = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5, conv_impl="auto")
+CPU_DIFFUSION_STEPS = 20
+# The short-run optimiser: Adam 1e-3 with EMA 0.99 every step from step 200. A run of 1,000 to
+# 3,000 steps at the paper's 2e-4 with EMA from step 2,000 would evaluate parameters that barely
+# left their initialisation.
+CPU_OPTIMIZER = dict(learning_rate=1e-3, ema_decay=0.99, ema_every=1, ema_start=200)
+CPU_STEPS_PER_CALL = 50
+CPU_LOG_EVERY = 100
+
+
+class CpuCell(NamedTuple):
+    """budget=cpu of one evaluation env: the plan horizon, optimiser steps and the size of the
+    generated dataset (0: the dataset as it is, locomotion)."""
+
+    horizon: int
+    train_steps: int
+    dataset_steps: int
+
+
+def cpu_cell(env_name: str) -> CpuCell:
+    """The cpu budget of `env_name`: a Maze2D layout ('maze2d-medium') or a locomotion env or
+    dataset ('hopper', 'hopper-medium-replay')."""
+    if env_name.startswith("maze2d-"):
+        maze = check_choice("maze", env_name[len("maze2d-"):], MAZES)
+        return CpuCell(MAZE2D_CPU_HORIZON[maze], MAZE2D_CPU_TRAIN_STEPS[maze],
+                       MAZE2D_CPU_DATASET_STEPS[maze])
+    check_choice("env", env_name.split("-", 1)[0], LOCOMOTION_ENVS)
+    return CpuCell(LOCOMOTION_CPU_HORIZON, LOCOMOTION_CPU_TRAIN_STEPS, 0)
+
+
+def apply_cpu_train(train: ml_collections.ConfigDict, steps: int) -> None:
+    """budget=cpu's run on a stack `train` section, in place: `steps` steps of CPU_OPTIMIZER for
+    every module, one checkpoint at the end."""
+    train.update(dict(steps=steps, log_every=CPU_LOG_EVERY, checkpoint_every=steps,
+                      steps_per_call=CPU_STEPS_PER_CALL))
+    for role in ("observation", "reward", "action"):
+        train[role].update(CPU_OPTIMIZER)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -120,6 +180,23 @@ def check_budget(budget: float) -> float:
     if not budget > 0.0:
         raise ValueError(f"budget: expected a number > 0 (1.0 = the paper's run), got {budget}")
     return float(budget)
+
+
+def paper_budget(text: str) -> float:
+    """A stack experiment's budget other than 'cpu': 'paper' -> 1.0; a number -> that fraction
+    of the paper's run (checked > 0)."""
+    if text == "paper":
+        return 1.0
+    try:
+        return check_budget(float(text))
+    except ValueError:
+        raise ValueError(f"budget: expected paper, cpu or a number > 0, got {text!r}") from None
+
+
+def parse_pomdp(text: str) -> bool | str:
+    """The pomdp= argument: true / 1 -> True, false / 0 / '' -> False, else a preset name (checked
+    by `pomdp_preset`)."""
+    return {"true": True, "1": True, "false": False, "0": False, "": False}.get(text.lower(), text)
 
 
 def _multiple(value: float, unit: int) -> int:

@@ -26,8 +26,9 @@ targets per dataset) at a CPU size: U-Net 32 x (1, 2, 4), K = 20 (epsilon predic
 paper) replanning from the previous plan re-noised to 4 levels, plan of CPU_HORIZON steps,
 transformers of width 64 (2 + 2 layers, FFN 256) over CPU_CONTEXT past + planned steps, Adam 1e-3
 with EMA 0.99 every step from step 200, CPU_TRAIN_STEPS steps, 15 evaluation episodes of 1,000
-steps per seed. One cell = 3 seeds (--seeds 0,1,2). On the 2-core CPU, extrapolated by FLOPs
-from the quickstart's measured run (python -m benchmarks.budget_costs,
+steps per seed. One cell = 3 seeds (--seeds 0,1,2). The numbers are paper_recipes' CPU_*
+constants, which the baselines' budget=cpu (experiments/baselines.py) reads too. On the 2-core
+CPU, extrapolated by FLOPs from the quickstart's measured run (python -m benchmarks.budget_costs,
 results/bench/budgets_cpu.json; no gain assumed from training the seeds in one program): one
 seed trains at about 19 steps/s (0.42 x the quickstart's FLOPs per step; small programs run below
 their FLOP rate on a CPU, so likely slower), one cell about 7.7 min of training + 3.0 min of
@@ -43,9 +44,10 @@ import ml_collections
 
 from dstacks_jax import paper_recipes
 
-CPU_HORIZON = 32
-CPU_CONTEXT = (8, 8)  # (context_history, context_future)
-CPU_TRAIN_STEPS = 3000
+# budget=cpu (the numbers live in paper_recipes, which the baselines' cpu budget reads too).
+CPU_HORIZON = paper_recipes.LOCOMOTION_CPU_HORIZON
+CPU_CONTEXT = paper_recipes.LOCOMOTION_CPU_CONTEXT  # (context_history, context_future)
+CPU_TRAIN_STEPS = paper_recipes.LOCOMOTION_CPU_TRAIN_STEPS
 # Estimated minutes of one cell (3 seeds: training + evaluation of 3 x 15 episodes of 1000 steps)
 # on the 2-core CPU (the docstring says how they were obtained).
 CPU_MINUTES = 11
@@ -54,22 +56,11 @@ CPU_MINUTES = 11
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
     args = paper_recipes.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": "paper"})
     env, dataset = paper_recipes.split_dataset_name(args["dataset"])
-    pomdp = {"true": True, "1": True, "false": False, "0": False, "": False}.get(
-        args["pomdp"].lower(), args["pomdp"])
+    pomdp = paper_recipes.parse_pomdp(args["pomdp"])
     if args["budget"] == "cpu":
         return cpu_config(env, dataset, pomdp=pomdp)
     return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp,
-                                    budget=paper_budget(args["budget"]))
-
-
-def paper_budget(text: str) -> float:
-    """'paper' -> 1.0; a number -> that fraction of the paper's run (checked > 0)."""
-    if text == "paper":
-        return 1.0
-    try:
-        return paper_recipes.check_budget(float(text))
-    except ValueError:
-        raise ValueError(f"budget: expected paper, cpu or a number > 0, got {text!r}") from None
+                                           budget=paper_recipes.paper_budget(args["budget"]))
 
 
 def cpu_config(env: str, dataset: str, pomdp: bool | str = False,
@@ -84,21 +75,16 @@ def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, context: tu
                     steps: int) -> None:
     """CPU-sized modules and run on a paper locomotion `config`, in place; the sampler's
     conditioning (guidance weight, temperature) stays the paper's."""
-    unet = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5, conv_impl="auto")
     transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=256)
     stack = config.stack
     for role in ("observation", "reward", "action"):
-        stack[role].unet.update(unet)
-        stack[role].diffusion.update(dict(num_steps=20, ddim_steps=10))
+        stack[role].unet.update(paper_recipes.CPU_UNET)
+        stack[role].diffusion.update(dict(num_steps=paper_recipes.CPU_DIFFUSION_STEPS,
+                                          ddim_steps=10))
         stack[role].transformer.update(transformer)
     # Replanning from the previous plan re-noised to 4 of the 20 levels: evaluation (1000-step
     # episodes, a plan every step) is 5x cheaper in the observation module.
     stack.observation.diffusion.warm_start_steps = 4
     stack.update(dict(obs_horizon=horizon, context_history=context[0],
                       context_future=context[1]))
-    train = config.train
-    per_call = 50
-    train.update(dict(steps=steps, log_every=100, checkpoint_every=steps,
-                      steps_per_call=per_call))
-    for role in ("observation", "reward", "action"):
-        train[role].update(dict(learning_rate=1e-3, ema_decay=0.99, ema_every=1, ema_start=200))
+    paper_recipes.apply_cpu_train(config.train, steps)

@@ -24,7 +24,9 @@ budget=cpu: the quickstart's stack (experiments/quickstart.py: U-Net 32 x (1, 2,
 x0-prediction, warm start from 4 levels, goal hold; transformers of width 64 over 4 past + 4
 planned steps; Adam 1e-3, EMA 0.99 every step), the plan shortened to CPU_HORIZON, trained
 CPU_TRAIN_STEPS steps on a generated dataset of CPU_DATASET_STEPS steps, 15 evaluation
-episodes per seed. One cell = 3 seeds (--seeds 0,1,2). On the 2-core CPU:
+episodes per seed. One cell = 3 seeds (--seeds 0,1,2). The numbers are paper_recipes' CPU_*
+constants; the baselines' budget=cpu (experiments/baselines.py) reads the same ones, so a baseline
+of a CPU table trains as many steps on the same generated file. On the 2-core CPU:
   measured: the umaze stack alone trains at 8.2 steps/s (the quickstart's run on the idle
     machine, results/quickstart_cpu.json: 3,500 steps in 426 s; 32 episodes in 44 s);
   extrapolated by FLOPs from that run (python -m benchmarks.budget_costs,
@@ -42,10 +44,11 @@ import ml_collections
 
 from dstacks_jax import paper_recipes
 
-# budget=cpu, per maze. Horizons: multiples of 4 (the U-Net halves the length twice).
-CPU_HORIZON = {"umaze": 128, "medium": 192, "large": 256}
-CPU_TRAIN_STEPS = {"umaze": 1500, "medium": 1000, "large": 1000}
-CPU_DATASET_STEPS = {"umaze": 100_000, "medium": 200_000, "large": 400_000}
+# budget=cpu, per maze (the numbers live in paper_recipes, which the baselines' cpu budget reads
+# too, so a baseline of a CPU table trains as long on the same generated file).
+CPU_HORIZON = paper_recipes.MAZE2D_CPU_HORIZON
+CPU_TRAIN_STEPS = paper_recipes.MAZE2D_CPU_TRAIN_STEPS
+CPU_DATASET_STEPS = paper_recipes.MAZE2D_CPU_DATASET_STEPS
 # Estimated minutes of one cell (3 seeds: training + evaluation of 3 x 15 episodes) on the 2-core
 # CPU (the docstring says how they were obtained).
 CPU_MINUTES = {"umaze": 10, "medium": 12, "large": 17}
@@ -57,48 +60,35 @@ def get_config(arg: str = "umaze") -> ml_collections.ConfigDict:
     if budget == "cpu":
         return cpu_config(maze, multi_goal=args["multi_goal"])
     return paper_recipes.maze2d_config(maze, multi_goal=args["multi_goal"],
-                                budget=paper_budget(budget))
-
-
-def paper_budget(text: str) -> float:
-    """'paper' -> 1.0; a number -> that fraction of the paper's run (checked > 0)."""
-    if text == "paper":
-        return 1.0
-    try:
-        return paper_recipes.check_budget(float(text))
-    except ValueError:
-        raise ValueError(f"budget: expected paper, cpu or a number > 0, got {text!r}") from None
+                                       budget=paper_recipes.paper_budget(budget))
 
 
 def cpu_config(maze: str, multi_goal: bool = False, **env_options) -> ml_collections.ConfigDict:
     """budget=cpu: the paper's experiment with the quickstart's model and a CPU-sized run."""
     config = paper_recipes.maze2d_config(maze, multi_goal=multi_goal, **env_options)
-    apply_cpu_model(config, CPU_HORIZON[maze], CPU_TRAIN_STEPS[maze])
-    config.data.num_steps = CPU_DATASET_STEPS[maze]
+    cell = paper_recipes.cpu_cell(f"maze2d-{maze}")
+    apply_cpu_model(config, cell.horizon, cell.train_steps)
+    config.data.num_steps = cell.dataset_steps
     return config
 
 
 def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, steps: int) -> None:
     """The quickstart's stack and optimiser (experiments/quickstart.py) on `config`, in place."""
-    unet = dict(dim=32, dim_mults=(1, 2, 4), kernel_size=5, conv_impl="auto")
+    unet = paper_recipes.CPU_UNET
+    levels = paper_recipes.CPU_DIFFUSION_STEPS
     transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=128,
                        dropout=0.0, transition_tokens=False)
     stack = config.stack
     obs = stack.observation
     obs.unet.update(unet)
-    obs.diffusion.update(dict(num_steps=20, predict_epsilon=False, use_guidance=False,
+    obs.diffusion.update(dict(num_steps=levels, predict_epsilon=False, use_guidance=False,
                               guidance_weight=1.0, temperature=0.5, ddim_steps=10,
                               warm_start_steps=4))
     for role in ("reward", "action"):
         stack[role].unet.update(unet)
-        stack[role].diffusion.update(dict(num_steps=20, predict_epsilon=False, ddim_steps=10))
+        stack[role].diffusion.update(dict(num_steps=levels, predict_epsilon=False, ddim_steps=10))
         stack[role].transformer.update(transformer)
     stack.action.transformer.transition_tokens = True
     stack.update(dict(obs_horizon=horizon, context_history=4, context_future=4,
                       progressive_goal_rate=0.1, goal_rest_dims=(2, 3), goal_hold_radius=0.5))
-    per_call = 50
-    train = config.train
-    train.update(dict(steps=steps, log_every=100, checkpoint_every=steps,
-                      steps_per_call=per_call))
-    for role in ("observation", "reward", "action"):
-        train[role].update(dict(learning_rate=1e-3, ema_decay=0.99, ema_every=1, ema_start=200))
+    paper_recipes.apply_cpu_train(config.train, steps)
