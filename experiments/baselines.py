@@ -4,18 +4,35 @@ Decision Diffuser / Diffuser where their modules are installed), one method per 
     dstacks run --config experiments/baselines.py:iql,hopper-medium
     dstacks run --config experiments/baselines.py:dt,walker2d-medium-replay,pomdp=true
     dstacks run --config experiments/baselines.py:cql,maze2d-umaze,budget=0.1
-    dstacks run --config experiments/baselines.py:bc,maze2d-umaze,budget=cpu
+    dstacks run --config experiments/baselines.py:dd,maze2d-medium,budget=cpu --config.seed=1
+    dstacks run --config experiments/baselines.py:bc,maze2d-umaze,budget=smoke
 
-Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>|cpu]'.
+Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>|cpu|smoke]'.
   method: bc | dt | iql | cql | dd | diffuser (a method whose module is absent is reported as
     not registered).
   dataset: hopper / walker2d / halfcheetah x medium / medium-replay / medium-expert, or
     maze2d-umaze / maze2d-medium / maze2d-large.
   pomdp: as experiments/locomotion.py (true: the last two velocity dims hidden; the training
     data is occluded the same way).
-  budget: a fraction of the method paper's optimiser steps (networks unchanged; for Maze2D the
-    generated dataset shrinks too, as the stack's budget runs), or 'cpu': the small networks and
-    short runs of recipes.CPU (a pipeline check; a 100k-step Maze2D dataset).
+  budget:
+    a number: a fraction of the method paper's optimiser steps (networks unchanged; for Maze2D
+      the generated dataset shrinks too, as the stack's budget runs).
+    cpu: the table budget. A table compares every method at the same training budget (steps
+      and model-size class), so a baseline at budget=cpu trains as the stack's budget=cpu cell
+      of the same dataset (experiments/maze2d.py, experiments/locomotion.py; the numbers are
+      read from dstacks_jax/paper_recipes.py, not repeated): the cell's optimiser steps
+      (Maze2D umaze 1,500, medium / large 1,000; locomotion 3,000) on the same data (Maze2D:
+      the same generated file of 100k / 200k / 400k steps; locomotion: the whole dataset) and
+      the same evaluation (15 episodes per seed). Dd and diffuser take the stack's CPU U-Net
+      (dim 32 x (1, 2, 4), kernel 5), K = 20 levels, its plan horizon of the dataset (Maze2D
+      128 / 192 / 256, locomotion 32) and its short-run optimiser (Adam 1e-3, EMA 0.99 every
+      step from step 200: their papers' 2e-4 with EMA from step 2,000 would not leave the
+      initialisation in 1,000 - 3,000 steps); their other choices stay their papers'. Bc, dt,
+      iql and cql keep their papers' networks, which are smaller than the stack's CPU model
+      (the same size class), for the same number of steps; DT's warmup keeps its paper share
+      of the run (10%). Details: dstacks_jax/baselines/recipes.py.
+    smoke: tiny networks and a few hundred to a few thousand steps (recipes.SMOKE) on a
+      100k-step Maze2D dataset: a pipeline check, not for scores.
 
 Hyper-parameters: dstacks_jax/baselines/recipes.py (each method's paper, with the choices made
 for our datasets). Data, env, evaluation seeds and episode count are the stack's
@@ -32,7 +49,6 @@ from dstacks_jax import paper_recipes
 from dstacks_jax.baselines import get_method, recipes
 from dstacks_jax.configs import DataConfig, EnvConfig, to_dict
 
-MAZE2D_CPU_STEPS = 100_000  # the Maze2D dataset size of budget=cpu
 LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in paper_recipes.LOCOMOTION_ENVS
                             for d in paper_recipes.LOCOMOTION_DATASETS)
 MAZE2D_DATASETS = tuple(f"maze2d-{m}" for m in paper_recipes.MAZES)
@@ -41,20 +57,20 @@ MAZE2D_DATASETS = tuple(f"maze2d-{m}" for m in paper_recipes.MAZES)
 def get_config(arg: str = "bc,maze2d-umaze") -> ml_collections.ConfigDict:
     args = paper_recipes.parse_arg(arg, ("method", "dataset"),
                                    {"pomdp": "false", "budget": "1.0"})
-    method, dataset, budget = args["method"], args["dataset"], args["budget"].lower()
+    method, dataset = args["method"], args["dataset"]
+    budget = recipes.check_budget(args["budget"].lower())
     spec = get_method(method)  # ConfigError "method 'dd' is not registered" when absent
-    steps = recipes.train_steps(method, budget)
     if dataset in MAZE2D_DATASETS:
         data, env_name, pomdp = _maze_data(dataset, budget), dataset, ""
     elif dataset in LOCOMOTION_DATASETS:
         env_name, _ = paper_recipes.split_dataset_name(dataset)
         data = _data(dataset, returns_scale=paper_recipes.RETURNS_SCALE[env_name],
                      reward_scale=paper_recipes.LOCOMOTION_REWARD_SCALE)
-        pomdp = paper_recipes.pomdp_preset({"true": True, "1": True, "false": False, "0": False,
-                                     "": False}.get(args["pomdp"].lower(), args["pomdp"]))
+        pomdp = paper_recipes.pomdp_preset(paper_recipes.parse_pomdp(args["pomdp"]))
     else:
         raise ValueError(f"dataset: expected one of {list(LOCOMOTION_DATASETS + MAZE2D_DATASETS)}"
                          f", got {dataset!r}")
+    steps = recipes.train_steps(method, budget, env_name)
     data.normalizer = "cdf" if method == "bc" else "gaussian"
     values = recipes.method_config(method, env_name, budget)
     if "decay_steps" in {f.name for f in dataclasses.fields(spec.config_type)}:
@@ -79,8 +95,10 @@ def get_config(arg: str = "bc,maze2d-umaze") -> ml_collections.ConfigDict:
 
 def _maze_data(dataset: str, budget: str) -> ml_collections.ConfigDict:
     maze = dataset.split("-", 1)[1]
-    if budget == "cpu":
-        num_steps = MAZE2D_CPU_STEPS
+    if budget == "smoke":
+        num_steps = recipes.SMOKE_MAZE2D_DATASET_STEPS
+    elif budget == "cpu":  # the stack's cpu cell's file (experiments/maze2d.py)
+        num_steps = paper_recipes.cpu_cell(dataset).dataset_steps
     else:
         fraction = paper_recipes.check_budget(float(budget))
         full = paper_recipes.MAZE2D_DATASET_STEPS[maze]

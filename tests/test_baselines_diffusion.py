@@ -110,10 +110,11 @@ def test_registry_recipes_and_config_errors():
     data, maze = _locomotion_data(), _maze_data()
     for method, spec in (("dd", dd.DecisionDiffuserConfig), ("diffuser", df.DiffuserConfig)):
         for env_name in ("hopper", "maze2d-umaze"):
-            for budget in ("1.0", "cpu"):
+            for budget in ("1.0", "smoke", "cpu"):
                 cfg = spec(**recipes.method_config(method, env_name, budget))
                 (dd.validate_dd_config if method == "dd" else df.validate_diffuser_config)(cfg)
-        assert recipes.train_steps(method, "cpu") % cfg.steps_per_call == 0
+                steps = recipes.train_steps(method, budget, env_name)
+                assert steps % cfg.steps_per_call == 0
     # horizon 0: the maze's own plan length (and, for Diffuser, its number of levels).
     maze_dd = dd.build_decision_diffuser(
         dd.DecisionDiffuserConfig(**recipes.method_config("dd", "maze2d-umaze")), maze)

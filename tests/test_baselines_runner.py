@@ -1,6 +1,7 @@
 """Every baseline method trains and evaluates through the runner on tiny data; resume is exact;
 a changed configuration in a work directory fails clearly."""
 
+import dataclasses
 import json
 import os
 
@@ -19,7 +20,7 @@ from dstacks_jax.testing import synthetic_episodes
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BASELINES = os.path.join(ROOT, "experiments", "baselines.py")
 
-# Tiny networks of each method (the cpu budget is still too large for a test).
+# Tiny networks of each method (the smoke budget is still too large for a test).
 TINY = {
     "bc": dict(hidden_sizes=(8,), batch_size=8),
     "dt": dict(hidden=8, num_layers=1, context_length=3, batch_size=4, warmup_steps=2),
@@ -37,7 +38,7 @@ def _dataset(tmp_path, obs_dim: int, act_dim: int, goal_dim: int = 0) -> str:
 
 
 def _config(method: str, dataset: str, path: str, steps: int = 4, **overrides):
-    config = load_experiment_config(f"{BASELINES}:{method},{dataset},budget=cpu")
+    config = load_experiment_config(f"{BASELINES}:{method},{dataset},budget=smoke")
     config.data.path = path
     config.train.steps, config.train.log_every, config.train.checkpoint_every = steps, 2, 2
     config.method_config.steps_per_call = 2
@@ -113,7 +114,7 @@ def _dstacks(*args, cwd=ROOT):
 def test_cli_runs_a_baseline_and_reports_unregistered_methods(tmp_path):
     path = _dataset(tmp_path, 4, 2, 2)
     workdir = tmp_path / "work"
-    flags = [f"--config={BASELINES}:bc,maze2d-umaze,budget=cpu", f"--workdir={workdir}",
+    flags = [f"--config={BASELINES}:bc,maze2d-umaze,budget=smoke", f"--workdir={workdir}",
              f"--config.data.path={path}", "--config.train.steps=4", "--config.train.log_every=2",
              "--config.train.checkpoint_every=2", "--config.method_config.steps_per_call=2",
              "--config.method_config.hidden_sizes=(8,)", "--config.eval.num_episodes=2",
@@ -141,7 +142,8 @@ def test_every_baseline_argument_parses_with_its_paper_recipe():
     for method in ("bc", "dt", "iql", "cql"):
         for arg in ([f"{method},{d}" for d in datasets + mazes]
                     + [f"{method},{d},pomdp=true" for d in datasets]
-                    + [f"{method},hopper-medium,budget=0.01", f"{method},maze2d-large,budget=cpu"]):
+                    + [f"{method},hopper-medium,budget=0.01", f"{method},maze2d-large,budget=smoke",
+                       f"{method},maze2d-large,budget=cpu", f"{method},hopper-medium,budget=cpu"]):
             experiment, spec, cfg = parse_baseline(load_experiment_config(f"{BASELINES}:{arg}"))
             assert experiment.method == spec.name == method
             assert experiment.train.steps % cfg.steps_per_call == 0
@@ -159,3 +161,76 @@ def test_every_baseline_argument_parses_with_its_paper_recipe():
     assert dt[0].train.steps == 100_000 and dt[0].data.normalizer == "gaussian"
     with pytest.raises(ValueError, match="dataset"):
         load_experiment_config(f"{BASELINES}:bc,hopper-expert")
+
+
+STACK_EXPERIMENTS = {"maze2d-medium": ("maze2d.py", "medium"),
+                     "hopper-medium": ("locomotion.py", "hopper-medium")}
+ALL_METHODS = ("bc", "dt", "iql", "cql", "dd", "diffuser")
+
+
+def _optimizer_fields(cfg) -> list[str]:
+    return [f.name for f in dataclasses.fields(cfg) if f.name.endswith("_optimizer")]
+
+
+@pytest.mark.parametrize("dataset", sorted(STACK_EXPERIMENTS))
+def test_cpu_budget_is_the_stack_cells_training_budget(dataset):
+    """budget=cpu trains every method as long as the stack's budget=cpu cell of the dataset, on
+    the same data (the same generated Maze2D file), with the same evaluation; dd and diffuser
+    also take its U-Net, levels, plan horizon and short-run optimiser; the cheap methods keep
+    their papers' networks."""
+    from dstacks_jax.baselines.runner import parse_baseline
+
+    name, arg = STACK_EXPERIMENTS[dataset]
+    stack = load_experiment_config(f"{os.path.join(ROOT, 'experiments', name)}:{arg},budget=cpu")
+    stack_obs, stack_opt = stack.stack.observation, stack.train.observation
+    if dataset == "maze2d-medium":  # the stack cell's numbers (experiments/maze2d.py)
+        assert (stack.train.steps, stack.data.num_steps, stack.stack.obs_horizon) == (
+            1000, 200_000, 192)
+    stack_data = {k: v for k, v in stack.data.to_dict().items() if k != "normalizer"}
+    for method in ALL_METHODS:
+        config = load_experiment_config(f"{BASELINES}:{method},{dataset},budget=cpu")
+        experiment, _, cfg = parse_baseline(config)
+        assert experiment.train.steps == stack.train.steps, method
+        data = {k: v for k, v in config.data.to_dict().items() if k != "normalizer"}
+        assert data == stack_data, method
+        assert experiment.eval.num_episodes == stack.eval.num_episodes == 15
+        assert experiment.env.name == stack.env.name
+        paper = parse_baseline(load_experiment_config(f"{BASELINES}:{method},{dataset}"))[2]
+        if method in ("dd", "diffuser"):
+            assert cfg.horizon == stack.stack.obs_horizon, method
+            assert (cfg.unet.dim, tuple(cfg.unet.dim_mults), cfg.unet.kernel_size) == (
+                stack_obs.unet.dim, tuple(stack_obs.unet.dim_mults), stack_obs.unet.kernel_size)
+            assert cfg.diffusion.num_steps == stack_obs.diffusion.num_steps == 20
+            # The method's own objective stays: DD predicts the noise, Diffuser x0.
+            assert cfg.diffusion.predict_epsilon == paper.diffusion.predict_epsilon
+            for field in _optimizer_fields(cfg):
+                opt = getattr(cfg, field)
+                assert (opt.learning_rate, opt.ema_decay, opt.ema_every, opt.ema_start) == (
+                    stack_opt.learning_rate, stack_opt.ema_decay, stack_opt.ema_every,
+                    stack_opt.ema_start), (method, field)
+        else:
+            network = ("hidden", "num_layers", "context_length") if method == "dt" else (
+                "hidden_sizes",)
+            assert [getattr(cfg, f) for f in network] == [getattr(paper, f) for f in network]
+    dt = parse_baseline(load_experiment_config(f"{BASELINES}:dt,{dataset},budget=cpu"))[2]
+    assert dt.warmup_steps == stack.train.steps // 10  # the paper's 10k of 1e5 steps
+
+
+def test_smoke_budget_keeps_the_pipeline_check_and_bad_budgets_fail():
+    from dstacks_jax.baselines import recipes
+    from dstacks_jax.baselines.runner import parse_baseline
+
+    for method in ALL_METHODS:
+        config = load_experiment_config(f"{BASELINES}:{method},maze2d-medium,budget=smoke")
+        experiment, _, cfg = parse_baseline(config)
+        assert experiment.train.steps == recipes.SMOKE_TRAIN_STEPS[method] <= 2_000
+        assert experiment.data.num_steps == recipes.SMOKE_MAZE2D_DATASET_STEPS == 100_000
+        if method in ("dd", "diffuser"):
+            assert cfg.horizon == 16 and cfg.unet.dim <= 32
+        elif method == "dt":
+            assert (cfg.hidden, cfg.num_layers) == (32, 1)
+        else:
+            assert tuple(cfg.hidden_sizes) == (64, 64)
+    for budget in ("gpu", "0", "-1", "paper"):
+        with pytest.raises(ValueError, match=r"budget: expected smoke / cpu or a number > 0"):
+            load_experiment_config(f"{BASELINES}:bc,maze2d-umaze,budget={budget}")

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dstacks_jax.baselines.runner import parse_baseline
 from dstacks_jax.experiment.datasets import occlude_for_env, prepare_datasets
 from dstacks_jax.experiment.spec import build_stack_config, load_experiment_module, parse_experiment
 from dstacks_jax.stack import DecisionStack
@@ -282,7 +283,11 @@ def readme_commands() -> list[tuple[str, str | None]]:
 def test_readme_lists_every_file_and_its_commands_parse():
     commands = readme_commands()
     files = {name for name, _ in commands}
-    assert {"locomotion", "maze2d", "arch_grid", "reward_ablation", "compositional"} <= files
+    assert {"locomotion", "maze2d", "arch_grid", "reward_ablation", "compositional",
+            "baselines"} <= files
     assert len(commands) >= 40
     for name, arg in commands:
-        parse_experiment(get_config(name, arg))
+        if name == "baselines":  # a baseline method, not a stack: its own parser
+            parse_baseline(get_config(name, arg))
+        else:
+            parse_experiment(get_config(name, arg))

@@ -18,8 +18,9 @@ Everything reuses the stack's parts: `modules.sequence_diffusion` (U-Net, schedu
 samplers), the stack's inverse-dynamics MLP (`modules.action.make_action_mlp` without a goal),
 its optimiser / EMA update and its windowed data; `diffusion_common` holds what DD shares with
 Diffuser. Every hyper-parameter is a field of `DecisionDiffuserConfig`, its default the paper's
-(or its release's) value with the source beside it; `MAZE2D` and `CPU` are the overrides of the
-runner's recipes (registered with `recipes.register_recipe` under the method name "dd").
+(or its release's) value with the source beside it; `MAZE2D`, `SMOKE` and `cpu_budget` are the
+overrides of the runner's recipes (registered with `recipes.register_recipe` under the method
+name "dd").
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ import jax
 import jax.numpy as jnp
 
 from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
-                                                    env_action, goal_observation,
+                                                    cpu_budget_overrides, env_action,
+                                                    goal_observation,
                                                     inpainted_goal_dims, maze_settings,
                                                     make_modules_training, plan_fixed_mask,
                                                     windowed_data, with_normalizers)
@@ -106,15 +108,23 @@ MAZE2D_SIZES = {"maze2d-umaze": dict(horizon=180), "maze2d-medium": dict(horizon
 
 # Overrides of the defaults, by the runner's recipe names (`recipes.register_recipe`).
 MAZE2D = dict(horizon=0)
-# A budget for a few CPU minutes: short plans, 20 levels, a small U-Net, EMA from step 100.
-CPU = dict(horizon=16, unet=UnetConfig(dim=32, dim_mults=(1, 2, 4), kernel_size=5),
+# budget=smoke, a pipeline check of a few CPU minutes: short plans, 20 levels, a small U-Net,
+# EMA from step 100.
+SMOKE = dict(horizon=16, unet=UnetConfig(dim=32, dim_mults=(1, 2, 4), kernel_size=5),
            diffusion=dataclasses.replace(DecisionDiffuserConfig.diffusion, num_steps=20),
            inverse_dynamics=MLPConfig(hidden_sizes=(128, 128)),
            diffusion_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
            inverse_optimizer=dataclasses.replace(_DD_OPTIMIZER, ema_start=100),
            batch_size=32, steps_per_call=10)
 TRAIN_STEPS = 1_000_000  # release n_train_steps
-CPU_TRAIN_STEPS = 200
+SMOKE_TRAIN_STEPS = 200
+
+
+def cpu_budget(values: dict, env_name: str) -> dict:
+    """budget=cpu (recipes.py): the stack's CPU U-Net, K = 20, plan horizon and short-run
+    optimiser for both networks; DD's epsilon prediction, guidance, low-temperature sampling,
+    inverse dynamics and batch stay."""
+    return cpu_budget_overrides(values, env_name, ("diffusion_optimizer", "inverse_optimizer"))
 
 
 def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
@@ -258,4 +268,5 @@ register(MethodSpec(name="dd", config_type=DecisionDiffuserConfig,
                     make_method=make_decision_diffuser))
 register_recipe("dd", {f.name: getattr(DecisionDiffuserConfig, f.name)
                        for f in dataclasses.fields(DecisionDiffuserConfig)},
-                maze2d=MAZE2D, cpu=CPU, train_steps=TRAIN_STEPS, cpu_train_steps=CPU_TRAIN_STEPS)
+                maze2d=MAZE2D, smoke=SMOKE, cpu=cpu_budget, train_steps=TRAIN_STEPS,
+                smoke_train_steps=SMOKE_TRAIN_STEPS)

@@ -20,8 +20,8 @@ Built from the stack's parts (`modules.sequence_diffusion`, the value-guided DDP
 `generative.diffusion`, `nets.mlp.MLP`, the stack's optimiser / EMA update and windowed data);
 `diffusion_common` holds what it shares with the Decision Diffuser. Every hyper-parameter is a
 field of `DiffuserConfig`, its default the paper's (or its release's) value with the source
-beside it; `MAZE2D`, `CPU` (registered as the runner's recipes of "diffuser") and `LOCOMOTION`
-are the named overrides.
+beside it; `MAZE2D`, `SMOKE`, `cpu_budget` (registered as the runner's recipes of "diffuser")
+and `LOCOMOTION` are the named overrides.
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
-                                                    env_action, goal_observation,
+                                                    cpu_budget_overrides, env_action,
+                                                    goal_observation,
                                                     inpainted_goal_dims, maze_settings,
                                                     make_modules_training, plan_fixed_mask,
                                                     windowed_data, with_normalizers)
@@ -144,8 +145,9 @@ LOCOMOTION = {
     "halfcheetah": dict(horizon=4, unet=UnetConfig(dim=32, dim_mults=(1, 4, 8)),
                         guide_scale=1e-3, stop_grad_below=4),
 }
-# A budget for a few CPU minutes: 16-step plans, 10 levels, 8 plans per decision.
-CPU = dict(horizon=16, unet=UnetConfig(dim=16, dim_mults=(1, 2, 4), kernel_size=5),
+# budget=smoke, a pipeline check of a few CPU minutes: 16-step plans, 10 levels, 8 plans per
+# decision.
+SMOKE = dict(horizon=16, unet=UnetConfig(dim=16, dim_mults=(1, 2, 4), kernel_size=5),
            diffusion=dataclasses.replace(DiffuserConfig.diffusion, num_steps=10),
            value=MLPConfig(hidden_sizes=(128, 128), activation="mish"), num_samples=8,
            stop_grad_below=1,
@@ -153,7 +155,15 @@ CPU = dict(horizon=16, unet=UnetConfig(dim=16, dim_mults=(1, 2, 4), kernel_size=
            value_optimizer=dataclasses.replace(_DIFFUSER_OPTIMIZER, ema_start=100),
            batch_size=32, steps_per_call=10)
 TRAIN_STEPS = 1_000_000  # release n_train_steps of the diffusion (Maze2D 2e6; the value 2e5)
-CPU_TRAIN_STEPS = 200
+SMOKE_TRAIN_STEPS = 200
+
+
+def cpu_budget(values: dict, env_name: str) -> dict:
+    """budget=cpu (recipes.py): the stack's CPU U-Net, K = 20 (also on Maze2D, where the release
+    has 64 / 256), plan horizon and short-run optimiser for the diffusion and the value; x0
+    prediction, inpainting, value guidance (scale, steps, 64 plans per decision) and, on Maze2D,
+    the plan followed by the waypoint controller stay Diffuser's."""
+    return cpu_budget_overrides(values, env_name, ("diffusion_optimizer", "value_optimizer"))
 
 
 def validate_diffuser_config(cfg: DiffuserConfig) -> DiffuserConfig:
@@ -420,4 +430,5 @@ def make_diffuser(cfg: DiffuserConfig, data: MethodData) -> OfflineMethod:
 register(MethodSpec(name="diffuser", config_type=DiffuserConfig, make_method=make_diffuser))
 register_recipe("diffuser", {f.name: getattr(DiffuserConfig, f.name)
                              for f in dataclasses.fields(DiffuserConfig)},
-                maze2d=MAZE2D, cpu=CPU, train_steps=TRAIN_STEPS, cpu_train_steps=CPU_TRAIN_STEPS)
+                maze2d=MAZE2D, smoke=SMOKE, cpu=cpu_budget, train_steps=TRAIN_STEPS,
+                smoke_train_steps=SMOKE_TRAIN_STEPS)

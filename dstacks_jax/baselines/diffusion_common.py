@@ -5,8 +5,8 @@ inverse-dynamics MLP, a value function) is a `Module` whose loss reads a `Window
 updated by the stack's own `train.make_module_update` (Adam on the flat parameter vector, EMA,
 non-finite updates dropped). This file adds what a method around them needs: the windowed data
 of a `MethodData` under the method's own normaliser, init / train_steps over named modules,
-and the start / goal inpainting of a plan (Maze2D: the current observation at position 0, the
-target at the last position).
+the start / goal inpainting of a plan (Maze2D: the current observation at position 0, the
+target at the last position), and the budget=cpu overrides of both (`cpu_budget_overrides`).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from dstacks_jax import paper_recipes
 from dstacks_jax.baselines.method import MethodData, check_goal_kind
 from dstacks_jax.configs import ConfigError, OptimizerConfig
 from dstacks_jax.data.normalizers import NORMALIZERS, DataNormalizers, fit_data_normalizers
@@ -55,6 +56,21 @@ def with_normalizers(method: str, data: MethodData, kind: str, clip_denoised: bo
                           f"needs a normaliser onto [-1, 1] ('cdf' or 'minmax'), got "
                           f"{n.observations.kind!r} / {n.actions.kind!r}")
     return data._replace(normalizers=n)
+
+
+def cpu_budget_overrides(values: dict, env_name: str, optimizers: Sequence[str]) -> dict:
+    """budget=cpu of a diffusion baseline (recipes.py): on the method's recipe `values`, the
+    stack's CPU U-Net, number of levels and plan horizon of `env_name` (paper_recipes.cpu_cell),
+    and its short-run optimiser for each field named in `optimizers`; the rest of the recipe
+    (objective, conditioning, sampler, other networks) stays the method's."""
+    overrides = dict(
+        horizon=paper_recipes.cpu_cell(env_name).horizon,
+        unet=dataclasses.replace(values["unet"], **paper_recipes.CPU_UNET),
+        diffusion=dataclasses.replace(values["diffusion"],
+                                      num_steps=paper_recipes.CPU_DIFFUSION_STEPS))
+    for name in optimizers:
+        overrides[name] = dataclasses.replace(values[name], **paper_recipes.CPU_OPTIMIZER)
+    return overrides
 
 
 def maze_settings(method: str, env_name: str, table: Mapping[str, dict]) -> dict:
