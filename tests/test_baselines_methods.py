@@ -1,6 +1,8 @@
 """The baseline methods' key mechanisms: IQL's expectile loss, CQL's logsumexp penalty, the
 Decision Transformer's causal mask and return-to-go conditioning, hindsight transitions."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -216,3 +218,35 @@ def test_unregistered_method_and_bad_goal_source_fail_clearly():
         spec.make_method(spec.config_type(goal_source="hindsight"), data)
     with pytest.raises(ConfigError, match="expectile"):
         spec.make_method(spec.config_type(expectile=1.5), data)
+    for method, field, value, message in (
+            ("cql", "hidden_sizes", (), "hidden_sizes must be positive"),
+            ("cql", "tau", 1.5, r"tau must be in \[0, 1\]"),
+            ("cql", "min_q_weight", -1.0, "min_q_weight must be >= 0"),
+            ("iql", "learning_rate", 0.0, "learning_rate must be > 0"),
+            ("bc", "goal_source", "hindsight", "goal_source='hindsight' needs a positional"),
+            ("dt", "num_heads", 0, "num_heads must be >= 1")):
+        spec = get_method(method)
+        with pytest.raises(ConfigError, match=f"method_config.{message}"):
+            spec.make_method(spec.config_type(**{field: value}), data)
+
+
+def test_recipe_config_takes_every_default_from_the_recipe():
+    from dstacks_jax.baselines import recipes
+
+    @recipes.recipe_config({"width": 8, "sizes": (2, 2)})
+    class Small:
+        width: int
+        sizes: tuple[int, ...]
+        name: str = "own"
+
+    assert Small() == Small(width=8, sizes=(2, 2), name="own")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Small().width = 3
+    for n in ("bc", "dt", "iql", "cql"):  # the registered configs are the recipes
+        config_type = get_method(n).config_type
+        assert {k: getattr(config_type(), k) for k in recipes.PAPER[n]} == recipes.PAPER[n]
+    with pytest.raises(TypeError, match=r"\['depth'\] are not fields"):
+        recipes.recipe_config({"width": 8, "depth": 2})(type("Bad", (), {
+            "__annotations__": {"width": "int"}}))
+    with pytest.raises(TypeError, match="no default"):
+        recipes.recipe_config({})(type("Bad", (), {"__annotations__": {"width": "int"}}))

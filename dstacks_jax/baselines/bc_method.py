@@ -6,31 +6,28 @@ The goal source "auto" picks what the stack's comparison picks: no goal for retu
 
 from __future__ import annotations
 
-import dataclasses
-
 import flax.struct
 import jax
 
 from dstacks_jax.baselines import recipes
 from dstacks_jax.baselines.bc import (GOAL_SOURCES, BCConfig, bc_policy, init_bc, make_bc_data,
                                       make_bc_update, validate_bc_config)
-from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
+from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod,
+                                          check_goal_source, register)
 from dstacks_jax.configs import ConfigError
 
-_P = recipes.BC
 
-
-@dataclasses.dataclass(frozen=True)
+@recipes.recipe_config(recipes.BC)
 class BCMethodConfig:
     """BCConfig's fields plus the goal source ("auto" | "dataset" | "hindsight" | "none")."""
 
-    hidden_sizes: tuple[int, ...] = _P["hidden_sizes"]
-    activation: str = _P["activation"]
-    learning_rate: float = _P["learning_rate"]
-    batch_size: int = _P["batch_size"]
-    steps_per_call: int = _P["steps_per_call"]
-    goal_source: str = _P["goal_source"]
-    hindsight_horizon: int = _P["hindsight_horizon"]
+    hidden_sizes: tuple[int, ...]
+    activation: str
+    learning_rate: float
+    batch_size: int
+    steps_per_call: int
+    goal_source: str
+    hindsight_horizon: int
 
     def bc_config(self) -> BCConfig:
         return BCConfig(hidden_sizes=tuple(self.hidden_sizes), activation=self.activation,
@@ -53,10 +50,7 @@ def resolve_goal_source(goal_source: str, data: MethodData) -> str:
     if goal_source not in GOAL_SOURCES:
         raise ConfigError(f"method_config.goal_source={goal_source!r} is not one of "
                           f"{['auto', *GOAL_SOURCES]}")
-    if goal_source != "none" and data.goal_kind == "return":
-        raise ConfigError(f"method_config.goal_source={goal_source!r} needs a positional goal "
-                          f"(Maze2D); {data.env_name} is return-conditioned: use 'none'")
-    return goal_source
+    return check_goal_source(goal_source, data)
 
 
 def make_bc_method(cfg: BCMethodConfig, data: MethodData) -> OfflineMethod:

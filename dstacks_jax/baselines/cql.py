@@ -14,7 +14,6 @@ Target Q networks follow by Polyak averaging. Hyper-parameters: `recipes.CQL`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import flax.struct
@@ -23,52 +22,43 @@ import jax.numpy as jnp
 import optax
 
 from dstacks_jax.baselines import recipes
-from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
-from dstacks_jax.baselines.networks import (QEnsemble, TanhGaussianActor, polyak,
+from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod, check_fields,
+                                          register)
+from dstacks_jax.baselines.networks import (QEnsemble, TanhGaussianActor, deterministic_policy,
+                                            gradient_step, init_critic, polyak,
+                                            q_learning_data, scanned_train_steps,
                                             tanh_gaussian_sample)
-from dstacks_jax.baselines.transitions import (TransitionTable, make_transitions, policy_input,
-                                               reward_transform, sample_transitions)
-from dstacks_jax.configs import ConfigError
+from dstacks_jax.baselines.transitions import TransitionTable, sample_transitions
 from dstacks_jax.envs.evaluate import Policy
 
-_P = recipes.CQL
 
-
-@dataclasses.dataclass(frozen=True)
+@recipes.recipe_config(recipes.CQL)
 class CQLConfig:
-    hidden_sizes: tuple[int, ...] = _P["hidden_sizes"]
-    critic_learning_rate: float = _P["critic_learning_rate"]
-    actor_learning_rate: float = _P["actor_learning_rate"]
-    alpha_learning_rate: float = _P["alpha_learning_rate"]
-    batch_size: int = _P["batch_size"]
-    discount: float = _P["discount"]
-    tau: float = _P["tau"]
-    min_q_weight: float = _P["min_q_weight"]
-    num_sampled_actions: int = _P["num_sampled_actions"]
-    target_entropy_per_dim: float = _P["target_entropy_per_dim"]
-    backup_entropy: bool = _P["backup_entropy"]
-    reward_transform: str = _P["reward_transform"]
-    goal_source: str = _P["goal_source"]
-    hindsight_horizon: int = _P["hindsight_horizon"]
-    goal_radius: float = _P["goal_radius"]
-    steps_per_call: int = _P["steps_per_call"]
+    hidden_sizes: tuple[int, ...]
+    critic_learning_rate: float
+    actor_learning_rate: float
+    alpha_learning_rate: float
+    batch_size: int
+    discount: float
+    tau: float
+    min_q_weight: float
+    num_sampled_actions: int
+    target_entropy_per_dim: float
+    backup_entropy: bool
+    reward_transform: str
+    goal_source: str
+    hindsight_horizon: int
+    goal_radius: float
+    steps_per_call: int
 
 
 def validate_cql(cfg: CQLConfig) -> CQLConfig:
-    if not cfg.hidden_sizes or any(int(h) < 1 for h in cfg.hidden_sizes):
-        raise ConfigError(f"method_config.hidden_sizes must be positive, got {cfg.hidden_sizes}")
-    for name in ("batch_size", "steps_per_call", "num_sampled_actions", "hindsight_horizon"):
-        if getattr(cfg, name) < 1:
-            raise ConfigError(f"method_config.{name} must be >= 1, got {getattr(cfg, name)}")
-    for name in ("critic_learning_rate", "actor_learning_rate", "alpha_learning_rate",
-                 "goal_radius"):
-        if not getattr(cfg, name) > 0:
-            raise ConfigError(f"method_config.{name} must be > 0, got {getattr(cfg, name)}")
-    for name in ("discount", "tau"):
-        if not 0.0 <= getattr(cfg, name) <= 1.0:
-            raise ConfigError(f"method_config.{name} must be in [0, 1], got {getattr(cfg, name)}")
-    if cfg.min_q_weight < 0:
-        raise ConfigError(f"method_config.min_q_weight must be >= 0, got {cfg.min_q_weight}")
+    check_fields(cfg, sizes=("hidden_sizes",),
+                 at_least_one=("batch_size", "steps_per_call", "num_sampled_actions",
+                               "hindsight_horizon"),
+                 positive=("critic_learning_rate", "actor_learning_rate", "alpha_learning_rate",
+                           "goal_radius"),
+                 unit_interval=("discount", "tau"), non_negative=("min_q_weight",))
     return cfg
 
 
@@ -103,13 +93,8 @@ class CQLState:
 
 def make_cql(cfg: CQLConfig, data: MethodData) -> OfflineMethod:
     validate_cql(cfg)
-    if cfg.goal_source != "none" and data.goal_kind == "return":
-        raise ConfigError(f"method_config.goal_source={cfg.goal_source!r} needs a positional "
-                          f"goal (Maze2D); {data.env_name} is return-conditioned")
-    table = make_transitions(data.train, data.normalizers, cfg.goal_source)
-    transform = reward_transform(cfg.reward_transform, data.train)
-    act_dim = data.train.act_dim
-    in_dim = data.train.obs_dim + table.goal_dim
+    table, transform, act_dim, in_dim = q_learning_data(data, cfg.goal_source,
+                                                        cfg.reward_transform)
     target_entropy = cfg.target_entropy_per_dim * act_dim
     n = cfg.num_sampled_actions
     critic = QEnsemble(cfg.hidden_sizes, num=2)
@@ -120,13 +105,12 @@ def make_cql(cfg: CQLConfig, data: MethodData) -> OfflineMethod:
 
     def init(key: jax.Array) -> CQLState:
         kq, ka = jax.random.split(key)
-        x, a = jnp.zeros((1, in_dim)), jnp.zeros((1, act_dim))
-        q_params, a_params = critic.init(kq, x, a), actor.init(ka, x)
+        q_params, target = init_critic(critic, kq, in_dim, act_dim)
+        a_params = actor.init(ka, jnp.zeros((1, in_dim)))
         log_alpha = jnp.zeros((), jnp.float32)
-        return CQLState(critic=q_params, target_critic=jax.tree_util.tree_map(jnp.copy, q_params),
-                        actor=a_params, log_alpha=log_alpha,
-                        critic_opt=critic_opt.init(q_params), actor_opt=actor_opt.init(a_params),
-                        alpha_opt=alpha_opt.init(log_alpha))
+        return CQLState(critic=q_params, target_critic=target, actor=a_params,
+                        log_alpha=log_alpha, critic_opt=critic_opt.init(q_params),
+                        actor_opt=actor_opt.init(a_params), alpha_opt=alpha_opt.init(log_alpha))
 
     def sample_actions(params, x, key, num):
         """x: [B, in] -> (actions [B, num, act], log densities [B, num])."""
@@ -152,16 +136,14 @@ def make_cql(cfg: CQLConfig, data: MethodData) -> OfflineMethod:
             q_pi = jnp.min(q_at(state.critic, b.observations, a_pi), axis=0)[:, 0]
             return jnp.mean(alpha * logp[:, 0] - q_pi), logp[:, 0]
 
-        (pi_loss, logp), pi_grads = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
-        pi_updates, pi_opt = actor_opt.update(pi_grads, state.actor_opt)
-        actor_params = optax.apply_updates(state.actor, pi_updates)
+        (pi_loss, logp), actor_params, pi_opt = gradient_step(actor_loss, state.actor, actor_opt,
+                                                              state.actor_opt, has_aux=True)
 
         def alpha_loss(log_alpha):
             return -jnp.mean(log_alpha * jax.lax.stop_gradient(logp + target_entropy))
 
-        al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha)
-        al_updates, al_opt = alpha_opt.update(al_grad, state.alpha_opt)
-        log_alpha = optax.apply_updates(state.log_alpha, al_updates)
+        al_loss, log_alpha, al_opt = gradient_step(alpha_loss, state.log_alpha, alpha_opt,
+                                                   state.alpha_opt)
 
         # The critic's targets and sampled actions come from the actor before this step's update.
         a_next, logp_next = sample_actions(state.actor, b.next_observations, k_next, 1)
@@ -185,10 +167,8 @@ def make_cql(cfg: CQLConfig, data: MethodData) -> OfflineMethod:
             total = bellman + cfg.min_q_weight * jnp.sum(penalty)
             return total, (bellman, jnp.mean(penalty), jnp.mean(q_data))
 
-        (q_loss, (bellman, penalty, q_mean)), q_grads = jax.value_and_grad(
-            critic_loss, has_aux=True)(state.critic)
-        q_updates, q_opt = critic_opt.update(q_grads, state.critic_opt)
-        critic_params = optax.apply_updates(state.critic, q_updates)
+        (q_loss, (bellman, penalty, q_mean)), critic_params, q_opt = gradient_step(
+            critic_loss, state.critic, critic_opt, state.critic_opt, has_aux=True)
         new = CQLState(critic=critic_params,
                        target_critic=polyak(state.target_critic, critic_params, cfg.tau),
                        actor=actor_params, log_alpha=log_alpha, critic_opt=q_opt,
@@ -198,33 +178,14 @@ def make_cql(cfg: CQLConfig, data: MethodData) -> OfflineMethod:
                    "alpha/value": alpha, "actor/entropy": -jnp.mean(logp)}
         return new, metrics
 
-    @jax.jit
-    def scanned(state: CQLState, key: jax.Array, table: TransitionTable):
-        def body(s, i):
-            return one_step(s, jax.random.fold_in(key, i), table)
-
-        state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.steps_per_call))
-        return state, jax.tree_util.tree_map(jnp.mean, metrics)
-
-    def train_steps(state: CQLState, key: jax.Array):
-        return scanned(state, key, table)
-
     def policy(state: CQLState) -> Policy:
         params = state.actor
+        return deterministic_policy(lambda x: jnp.tanh(actor.apply(params, x)[0]), data,
+                                    cfg.goal_source)
 
-        def init_fn(observation, goal, key):
-            del observation, goal, key
-            return jnp.zeros((), jnp.int32)
-
-        def act(pstate, observation, goal, key, previous_reward):
-            del key, previous_reward
-            x = policy_input(data.normalizers, cfg.goal_source, observation, goal)
-            mu, _ = actor.apply(params, x[None])
-            return jnp.tanh(mu[0]), pstate + 1
-
-        return Policy(init=init_fn, act=act)
-
-    return OfflineMethod(init=init, train_steps=train_steps, policy=policy)
+    return OfflineMethod(init=init, train_steps=scanned_train_steps(one_step, cfg.steps_per_call,
+                                                                    table),
+                         policy=policy)
 
 
 SPEC = register(MethodSpec(name="cql", config_type=CQLConfig, make_method=make_cql))

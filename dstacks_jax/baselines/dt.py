@@ -16,7 +16,6 @@ return in the training data. Hyper-parameters: `recipes.DT`.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -27,51 +26,44 @@ import numpy as np
 import optax
 
 from dstacks_jax.baselines import recipes
-from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
+from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod, check_fields,
+                                          register)
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.data.episodes import Episodes
 from dstacks_jax.envs.evaluate import Policy
 from dstacks_jax.nets.layer_norm import LayerNorm
 from dstacks_jax.nets.transformer import TransformerBlock
 
-_P = recipes.DT
-
-
-@dataclasses.dataclass(frozen=True)
+@recipes.recipe_config(recipes.DT)
 class DTConfig:
-    context_length: int = _P["context_length"]
-    hidden: int = _P["hidden"]
-    num_layers: int = _P["num_layers"]
-    num_heads: int = _P["num_heads"]
-    dropout: float = _P["dropout"]
-    learning_rate: float = _P["learning_rate"]
-    weight_decay: float = _P["weight_decay"]
-    warmup_steps: int = _P["warmup_steps"]
-    grad_clip: float = _P["grad_clip"]
-    batch_size: int = _P["batch_size"]
-    steps_per_call: int = _P["steps_per_call"]
-    return_scale: float = _P["return_scale"]
-    target_return: float = _P["target_return"]  # raw return; 0: from the data (module doc)
-    target_return_scale: float = _P["target_return_scale"]
-    max_timestep: int = _P["max_timestep"]  # timestep table size; 0: the longest episode / env
+    context_length: int
+    hidden: int
+    num_layers: int
+    num_heads: int
+    dropout: float
+    learning_rate: float
+    weight_decay: float
+    warmup_steps: int
+    grad_clip: float
+    batch_size: int
+    steps_per_call: int
+    return_scale: float
+    target_return: float  # raw return; 0: from the data (module doc)
+    target_return_scale: float
+    max_timestep: int  # timestep table size; 0: the longest episode / env
 
 
 def validate_dt(cfg: DTConfig) -> DTConfig:
-    for name in ("context_length", "hidden", "num_layers", "num_heads", "batch_size",
-                 "steps_per_call"):
-        if getattr(cfg, name) < 1:
-            raise ConfigError(f"method_config.{name} must be >= 1, got {getattr(cfg, name)}")
+    check_fields(cfg, at_least_one=("context_length", "hidden", "num_layers", "num_heads",
+                                    "batch_size", "steps_per_call"))
     if cfg.hidden % cfg.num_heads:
         raise ConfigError(f"method_config.hidden={cfg.hidden} must be divisible by "
                           f"num_heads={cfg.num_heads}")
     if not 0.0 <= cfg.dropout < 1.0:
         raise ConfigError(f"method_config.dropout must be in [0, 1), got {cfg.dropout}")
-    for name in ("learning_rate", "return_scale", "target_return_scale"):
-        if not getattr(cfg, name) > 0:
-            raise ConfigError(f"method_config.{name} must be > 0, got {getattr(cfg, name)}")
-    for name in ("weight_decay", "grad_clip", "warmup_steps", "max_timestep", "target_return"):
-        if getattr(cfg, name) < 0:
-            raise ConfigError(f"method_config.{name} must be >= 0, got {getattr(cfg, name)}")
+    check_fields(cfg, positive=("learning_rate", "return_scale", "target_return_scale"),
+                 non_negative=("weight_decay", "grad_clip", "warmup_steps", "max_timestep",
+                               "target_return"))
     return cfg
 
 

@@ -13,61 +13,51 @@ then Polyak averaging of the target Q networks. Hyper-parameters: `recipes.IQL` 
 
 from __future__ import annotations
 
-import dataclasses
-
 import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
 
 from dstacks_jax.baselines import recipes
-from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
+from dstacks_jax.baselines.method import (MethodData, MethodSpec, OfflineMethod, check_fields,
+                                          register)
 from dstacks_jax.baselines.networks import (QEnsemble, TanhMeanGaussianActor, ValueMLP,
-                                            gaussian_log_prob, polyak)
-from dstacks_jax.baselines.transitions import (TransitionTable, make_transitions, policy_input,
-                                               reward_transform, sample_transitions)
+                                            deterministic_policy, gaussian_log_prob,
+                                            gradient_step, init_critic, polyak,
+                                            q_learning_data, scanned_train_steps)
+from dstacks_jax.baselines.transitions import TransitionTable, sample_transitions
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.envs.evaluate import Policy
 
-_P = recipes.IQL
 
-
-@dataclasses.dataclass(frozen=True)
+@recipes.recipe_config(recipes.IQL)
 class IQLConfig:
-    hidden_sizes: tuple[int, ...] = _P["hidden_sizes"]
-    learning_rate: float = _P["learning_rate"]
-    actor_cosine_decay: bool = _P["actor_cosine_decay"]
+    hidden_sizes: tuple[int, ...]
+    learning_rate: float
+    actor_cosine_decay: bool
     # Length of the actor's cosine decay (0: the run's train.steps, set by the experiment file).
     decay_steps: int = 0
-    batch_size: int = _P["batch_size"]
-    discount: float = _P["discount"]
-    tau: float = _P["tau"]
-    expectile: float = _P["expectile"]
-    temperature: float = _P["temperature"]
-    max_weight: float = _P["max_weight"]
-    reward_transform: str = _P["reward_transform"]
-    goal_source: str = _P["goal_source"]  # none | dataset | hindsight (transitions.py)
-    hindsight_horizon: int = _P["hindsight_horizon"]
-    goal_radius: float = _P["goal_radius"]
-    steps_per_call: int = _P["steps_per_call"]
+    batch_size: int
+    discount: float
+    tau: float
+    expectile: float
+    temperature: float
+    max_weight: float
+    reward_transform: str
+    goal_source: str  # none | dataset | hindsight (transitions.py)
+    hindsight_horizon: int
+    goal_radius: float
+    steps_per_call: int
 
 
 def validate_iql(cfg: IQLConfig) -> IQLConfig:
-    if not cfg.hidden_sizes or any(int(h) < 1 for h in cfg.hidden_sizes):
-        raise ConfigError(f"method_config.hidden_sizes must be positive, got {cfg.hidden_sizes}")
-    for name in ("batch_size", "steps_per_call", "hindsight_horizon"):
-        if getattr(cfg, name) < 1:
-            raise ConfigError(f"method_config.{name} must be >= 1, got {getattr(cfg, name)}")
+    check_fields(cfg, sizes=("hidden_sizes",),
+                 at_least_one=("batch_size", "steps_per_call", "hindsight_horizon"))
     if not 0.0 < cfg.expectile < 1.0:
         raise ConfigError(f"method_config.expectile must be in (0, 1), got {cfg.expectile}")
-    for name in ("discount", "tau"):
-        if not 0.0 <= getattr(cfg, name) <= 1.0:
-            raise ConfigError(f"method_config.{name} must be in [0, 1], got {getattr(cfg, name)}")
-    for name in ("learning_rate", "max_weight", "goal_radius"):
-        if not getattr(cfg, name) > 0:
-            raise ConfigError(f"method_config.{name} must be > 0, got {getattr(cfg, name)}")
-    if cfg.temperature < 0:
-        raise ConfigError(f"method_config.temperature must be >= 0, got {cfg.temperature}")
+    check_fields(cfg, unit_interval=("discount", "tau"),
+                 positive=("learning_rate", "max_weight", "goal_radius"),
+                 non_negative=("temperature",))
     return cfg
 
 
@@ -95,13 +85,8 @@ class IQLState:
 
 def make_iql(cfg: IQLConfig, data: MethodData) -> OfflineMethod:
     validate_iql(cfg)
-    if cfg.goal_source != "none" and data.goal_kind == "return":
-        raise ConfigError(f"method_config.goal_source={cfg.goal_source!r} needs a positional "
-                          f"goal (Maze2D); {data.env_name} is return-conditioned")
-    table = make_transitions(data.train, data.normalizers, cfg.goal_source)
-    transform = reward_transform(cfg.reward_transform, data.train)
-    act_dim = data.train.act_dim
-    in_dim = data.train.obs_dim + table.goal_dim
+    table, transform, act_dim, in_dim = q_learning_data(data, cfg.goal_source,
+                                                        cfg.reward_transform)
     critic = QEnsemble(cfg.hidden_sizes, num=2)
     value = ValueMLP(cfg.hidden_sizes)
     actor = TanhMeanGaussianActor(cfg.hidden_sizes, act_dim)
@@ -112,12 +97,12 @@ def make_iql(cfg: IQLConfig, data: MethodData) -> OfflineMethod:
 
     def init(key: jax.Array) -> IQLState:
         kq, kv, ka = jax.random.split(key, 3)
-        x, a = jnp.zeros((1, in_dim)), jnp.zeros((1, act_dim))
-        q_params = critic.init(kq, x, a)
+        x = jnp.zeros((1, in_dim))
+        q_params, target = init_critic(critic, kq, in_dim, act_dim)
         v_params, a_params = value.init(kv, x), actor.init(ka, x)
-        return IQLState(critic=q_params, target_critic=jax.tree_util.tree_map(jnp.copy, q_params),
-                        value=v_params, actor=a_params, critic_opt=critic_opt.init(q_params),
-                        value_opt=value_opt.init(v_params), actor_opt=actor_opt.init(a_params))
+        return IQLState(critic=q_params, target_critic=target, value=v_params, actor=a_params,
+                        critic_opt=critic_opt.init(q_params), value_opt=value_opt.init(v_params),
+                        actor_opt=actor_opt.init(a_params))
 
     def one_step(state: IQLState, key: jax.Array, table: TransitionTable):
         b = sample_transitions(table, key, cfg.batch_size, horizon=cfg.hindsight_horizon,
@@ -129,9 +114,8 @@ def make_iql(cfg: IQLConfig, data: MethodData) -> OfflineMethod:
             v = value.apply(params, b.observations)
             return jnp.mean(expectile_loss(q_target - v, cfg.expectile)), v
 
-        (v_loss, v), v_grads = jax.value_and_grad(value_loss, has_aux=True)(state.value)
-        v_updates, v_opt = value_opt.update(v_grads, state.value_opt)
-        value_params = optax.apply_updates(state.value, v_updates)
+        (v_loss, v), value_params, v_opt = gradient_step(value_loss, state.value, value_opt,
+                                                         state.value_opt, has_aux=True)
 
         # The actor's advantage uses the value just updated (the reference implementation's order:
         # V, then the actor, then Q against the new V).
@@ -142,9 +126,8 @@ def make_iql(cfg: IQLConfig, data: MethodData) -> OfflineMethod:
             mean, log_std = actor.apply(params, b.observations)
             return -jnp.mean(weights * gaussian_log_prob(b.actions, mean, log_std))
 
-        a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor)
-        a_updates, a_opt = actor_opt.update(a_grads, state.actor_opt)
-        actor_params = optax.apply_updates(state.actor, a_updates)
+        a_loss, actor_params, a_opt = gradient_step(actor_loss, state.actor, actor_opt,
+                                                    state.actor_opt)
 
         next_v = value.apply(value_params, b.next_observations)
         backup = jax.lax.stop_gradient(rewards + cfg.discount * (1.0 - b.dones) * next_v)
@@ -153,9 +136,8 @@ def make_iql(cfg: IQLConfig, data: MethodData) -> OfflineMethod:
             q = critic.apply(params, b.observations, b.actions)  # [2, B]
             return jnp.sum(jnp.mean(jnp.square(q - backup[None]), axis=1)), q
 
-        (q_loss, q), q_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
-        q_updates, q_opt = critic_opt.update(q_grads, state.critic_opt)
-        critic_params = optax.apply_updates(state.critic, q_updates)
+        (q_loss, q), critic_params, q_opt = gradient_step(critic_loss, state.critic, critic_opt,
+                                                          state.critic_opt, has_aux=True)
         new = IQLState(critic=critic_params,
                        target_critic=polyak(state.target_critic, critic_params, cfg.tau),
                        value=value_params, actor=actor_params, critic_opt=q_opt,
@@ -165,34 +147,13 @@ def make_iql(cfg: IQLConfig, data: MethodData) -> OfflineMethod:
                    "actor/weight_mean": jnp.mean(weights)}
         return new, metrics
 
-    @jax.jit
-    def scanned(state: IQLState, key: jax.Array, table: TransitionTable):
-        def body(s, i):
-            return one_step(s, jax.random.fold_in(key, i), table)
-
-        state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.steps_per_call))
-        return state, jax.tree_util.tree_map(jnp.mean, metrics)
-
-    def train_steps(state: IQLState, key: jax.Array):
-        # The table is an argument of the compiled program, not a constant baked into it.
-        return scanned(state, key, table)
-
     def policy(state: IQLState) -> Policy:
         params = state.actor
+        return deterministic_policy(lambda x: actor.apply(params, x)[0], data, cfg.goal_source)
 
-        def init_fn(observation, goal, key):
-            del observation, goal, key
-            return jnp.zeros((), jnp.int32)
-
-        def act(pstate, observation, goal, key, previous_reward):
-            del key, previous_reward
-            x = policy_input(data.normalizers, cfg.goal_source, observation, goal)
-            mean, _ = actor.apply(params, x[None])
-            return mean[0], pstate + 1
-
-        return Policy(init=init_fn, act=act)
-
-    return OfflineMethod(init=init, train_steps=train_steps, policy=policy)
+    return OfflineMethod(init=init, train_steps=scanned_train_steps(one_step, cfg.steps_per_call,
+                                                                    table),
+                         policy=policy)
 
 
 SPEC = register(MethodSpec(name="iql", config_type=IQLConfig, make_method=make_iql))

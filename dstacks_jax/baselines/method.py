@@ -19,7 +19,7 @@ not (its recipe says which). A `Policy` takes and returns env units.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 
@@ -116,3 +116,32 @@ def check_goal_kind(goal_kind: str) -> str:
     if goal_kind not in GOAL_KINDS:
         raise ConfigError(f"goal_kind={goal_kind!r} is not one of {list(GOAL_KINDS)}")
     return goal_kind
+
+
+def check_goal_source(goal_source: str, data: MethodData) -> str:
+    """A goal source other than "none" needs positional goals: ConfigError on return-conditioned
+    (locomotion) data."""
+    if goal_source != "none" and data.goal_kind == "return":
+        raise ConfigError(f"method_config.goal_source={goal_source!r} needs a positional goal "
+                          f"(Maze2D); {data.env_name} is return-conditioned: use 'none'")
+    return goal_source
+
+
+def check_fields(cfg: Any, *, sizes: Sequence[str] = (), at_least_one: Sequence[str] = (),
+                 positive: Sequence[str] = (), unit_interval: Sequence[str] = (),
+                 non_negative: Sequence[str] = ()) -> None:
+    """The range checks of a method config: ConfigError naming the first field (as
+    method_config.<field>) out of its range. sizes: non-empty tuples of ints >= 1 (hidden
+    sizes); at_least_one: >= 1; positive: > 0; unit_interval: in [0, 1]; non_negative: >= 0."""
+    for name in sizes:
+        value = getattr(cfg, name)
+        if not value or any(int(h) < 1 for h in value):
+            raise ConfigError(f"method_config.{name} must be positive, got {value}")
+    checks = ((at_least_one, lambda v: v >= 1, ">= 1"), (positive, lambda v: v > 0, "> 0"),
+              (unit_interval, lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+              (non_negative, lambda v: v >= 0, ">= 0"))
+    for names, ok, text in checks:
+        for name in names:
+            if not ok(getattr(cfg, name)):
+                raise ConfigError(f"method_config.{name} must be {text}, got "
+                                  f"{getattr(cfg, name)}")
