@@ -347,8 +347,9 @@ def load_stack_from_modules(directories: dict[str, str], use_ema: bool = True
                             ) -> tuple[DecisionStack, dict]:
     """Combines modules from separate checkpoints: {role: checkpoint dir} -> (stack, params).
 
-    The observation module, its horizon and goal handling come from the 'observation'
-    checkpoint; the reward / action modules and the context window from the 'action' checkpoint.
+    The observation module, its horizon, goal handling and the stack's ordering come from the
+    'observation' checkpoint (a 'reward' checkpoint must have the same ordering); the reward /
+    action modules and the context window from the 'action' checkpoint.
     The checkpoints must share the data (dims, goals, normalisers); a mismatch names the field.
     """
     missing = {"observation", "action"} - set(directories)
@@ -369,9 +370,19 @@ def load_stack_from_modules(directories: dict[str, str], use_ema: bool = True
                   obs_history=obs_cfg.obs_history, goal_inpaint=obs_cfg.goal_inpaint,
                   progressive_goal_rate=obs_cfg.progressive_goal_rate,
                   goal_hold_radius=obs_cfg.goal_hold_radius, goal_rest_dims=obs_cfg.goal_rest_dims,
-                  use_reward="reward" in directories)
+                  use_reward="reward" in directories, ordering=obs_cfg.ordering)
+    if obs_cfg.ordering == "rsa" and obs_cfg.context_future != base.context_future:
+        # An "rsa" observation module reads the rewards planned over context_future steps.
+        raise CheckpointError(
+            f"{directories['observation']}: stack.context_future={obs_cfg.context_future} differs "
+            f"from {base.context_future} in {directories['action']} (ordering 'rsa')")
     if "reward" in directories:
         reward_cfg = loaded["reward"][0].config
+        # The ordering decides what the observation and reward modules read (their inputs).
+        if reward_cfg.ordering != obs_cfg.ordering:
+            raise CheckpointError(
+                f"{directories['reward']}: stack.ordering={reward_cfg.ordering!r} differs from "
+                f"{obs_cfg.ordering!r} in {directories['observation']}")
         if reward_cfg.context_length != base.context_length and reward_cfg.reward.kind != "mlp":
             raise CheckpointError(
                 f"{directories['reward']}: context length {reward_cfg.context_length} differs from "

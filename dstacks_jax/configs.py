@@ -19,6 +19,8 @@ REWARD_KINDS = ("diffusion", "transformer", "mlp")
 ACTION_KINDS = ("diffusion", "transformer", "mlp")
 GOAL_KINDS = ("return", "dataset", "hindsight")
 CONV_IMPLS = ("auto", "xla", "matmul", "shift")
+# Order in which the stack models observations (S) and rewards (R); actions (A) always come last.
+ORDERINGS = ("sra", "rsa")
 
 
 class ConfigError(ValueError):
@@ -103,7 +105,8 @@ class StackConfig:
 
     Window layout seen by the reward and action modules (length context_history + 1 + context_future):
     positions before the current one hold real past steps, the current position holds the real
-    observation, later positions hold the observation module's plan.
+    observation, later positions hold the observation module's plan (under ordering "rsa" the
+    reward module plans first and sees only the real positions).
     """
 
     obs_dim: int
@@ -124,6 +127,11 @@ class StackConfig:
     progressive_goal_rate: float = 0.0  # extra goal-inpainted positions per env step (0 = off)
     goal_hold_radius: float = 0.0  # within it (env units) the whole plan is the goal (0 = off)
     goal_rest_dims: tuple[int, ...] = ()  # dims pinned to 0 (env units) where the goal is inpainted
+    # "sra" (the paper's): observations, then rewards along the plan, then actions. "rsa" (the
+    # paper's ordering ablation): rewards from the real history and goal first, then
+    # observations conditioned on them, then actions (unchanged). A config without the field
+    # (e.g. an older checkpoint's) reads as "sra".
+    ordering: str = "sra"
 
     @property
     def context_length(self) -> int:
@@ -224,6 +232,15 @@ def validate_stack(cfg: StackConfig) -> StackConfig:
     _check_choice("reward.kind", cfg.reward.kind, REWARD_KINDS)
     _check_choice("action.kind", cfg.action.kind, ACTION_KINDS)
     _check_choice("goal_kind", cfg.goal_kind, GOAL_KINDS)
+    _check_choice("ordering", cfg.ordering, ORDERINGS)
+    if cfg.ordering == "rsa" and not cfg.use_reward:
+        raise ConfigError("ordering='rsa' conditions the observation module on the reward "
+                          "module's plan: it needs use_reward=True")
+    if cfg.ordering == "rsa" and cfg.reward.kind == "mlp":
+        raise ConfigError(
+            "ordering='rsa' needs a reward module that predicts future rewards from the real "
+            "history: reward.kind='mlp' reads only each step's own (not yet planned) "
+            "observation; use 'transformer' or 'diffusion'")
     for role in ("observation", "reward", "action"):
         _check_choice(f"{role}.unet.conv_impl", getattr(cfg, role).unet.conv_impl, CONV_IMPLS)
     for name in ("obs_dim", "act_dim", "goal_dim", "obs_horizon", "replan_every"):

@@ -21,6 +21,8 @@ from typing import Any, Mapping
 
 import ml_collections
 
+from dstacks_jax.configs import ORDERINGS
+
 # ---------------------------------------------------------------------------------------------
 # The paper's numbers (sources per value: docs/hyperparameters.md).
 
@@ -190,17 +192,20 @@ def paper_module(role: str, kind: str, *, pomdp: bool = False, maze: bool = Fals
 
 def paper_stack(observation: str = "diffusion", reward: str = "transformer",
                 action: str = "transformer", *, pomdp: bool = False, maze: str = "",
-                use_reward: bool = True) -> ml_collections.ConfigDict:
+                use_reward: bool = True, ordering: str = "sra") -> ml_collections.ConfigDict:
     """The `stack` section. Locomotion: return-conditioned, plan of 100 observations with the
     current one inpainted (obs_history 0, as the release), context 50 past + 20 planned steps.
     Maze2D (`maze` set): goal = target (x, y) relabelled from the window end (hindsight),
-    inpainted at the plan end with progressive conditioning, horizon 180 / 256 / 300."""
+    inpainted at the plan end with progressive conditioning, horizon 180 / 256 / 300.
+    ordering: "sra" (the paper's) or "rsa" (its ordering ablation: rewards planned first)."""
+    check_choice("ordering", ordering, ORDERINGS)
     fields = dict(
         observation=paper_module("observation", observation, pomdp=pomdp, maze=bool(maze)),
         reward=paper_module("reward", reward), action=paper_module("action", action),
         use_reward=use_reward, obs_horizon=LOCOMOTION_HORIZON, obs_history=0,
         context_history=CONTEXT_HISTORY, context_future=CONTEXT_FUTURE, replan_every=1,
-        goal_kind="return", goal_obs_dims=(), goal_inpaint=False, progressive_goal_rate=0.0)
+        goal_kind="return", goal_obs_dims=(), goal_inpaint=False, progressive_goal_rate=0.0,
+        ordering=ordering)
     if maze:
         check_choice("maze", maze, MAZES)
         fields.update(obs_horizon=MAZE2D_HORIZON[maze], goal_kind="hindsight",
@@ -272,14 +277,14 @@ def pomdp_preset(pomdp: bool | str) -> str:
 
 def locomotion_config(env: str, dataset: str, pomdp: bool | str = False, budget: float = 1.0, *,
                       observation: str = "diffusion", reward: str = "transformer",
-                      action: str = "transformer", use_reward: bool = True
-                      ) -> ml_collections.ConfigDict:
+                      action: str = "transformer", use_reward: bool = True,
+                      ordering: str = "sra") -> ml_collections.ConfigDict:
     """D4RL locomotion (hopper / walker2d / halfcheetah x medium / medium-replay / medium-expert),
     MDP or POMDP (`pomdp`: True for the main tables' occlusion, or a POMDP_PRESETS name).
 
     data.name is '<env>-<dataset>'; the registry reports how to get a missing file, and
     --config.data.path=FILE.hdf5 takes a D4RL file. A POMDP run sets env.pomdp; the experiment
-    path drops the same dims from a full-size dataset.
+    path drops the same dims from a full-size dataset. ordering: as `paper_stack`.
     """
     check_choice("env", env, LOCOMOTION_ENVS)
     check_choice("dataset", dataset, LOCOMOTION_DATASETS)
@@ -288,7 +293,7 @@ def locomotion_config(env: str, dataset: str, pomdp: bool | str = False, budget:
         data=_data(f"{env}-{dataset}", returns_scale=RETURNS_SCALE[env],
                    reward_scale=LOCOMOTION_REWARD_SCALE),
         stack=paper_stack(observation, reward, action, pomdp=bool(occlusion),
-                          use_reward=use_reward),
+                          use_reward=use_reward, ordering=ordering),
         train=paper_train(budget), env=_env(env, pomdp=occlusion),
         eval_=paper_eval(TARGET_RETURN[(env, dataset)]))
 

@@ -1,5 +1,10 @@
 """DecisionStack: the three modules chained into a planner (observation plan -> rewards -> action).
 
+Ordering. `stack.ordering = "sra"` (the paper's) plans observations, then rewards along them, then
+the action. "rsa" (the paper's ordering ablation) plans the rewards first from the real history and
+the goal, then observations conditioned on those rewards, then the action from both (the action
+module is the same under both orderings).
+
 Embedding contract. `act` is a pure function
 
     action, state = stack.act(params, state, observation, goal, key, previous_reward)
@@ -175,9 +180,14 @@ class DecisionStack:
         if cfg.observation.diffusion.warm_start_steps > 0 and cfg.observation.kind == "diffusion":
             obs = self.normalizers.observations.normalize(observation)
             state = state.replace(observations=state.observations.at[0].set(obs))
-            plan = self._observation_plan(params, state, self._model_goal(goal), key, warm=False,
+            model_goal, rewards = self._model_goal(goal), None
+            if cfg.ordering == "rsa":
+                reward_key, key = jax.random.split(key)
+                rewards = self._reward_plan(params, self._real_context(state, model_goal),
+                                            reward_key, controls)[0]
+            plan = self._observation_plan(params, state, model_goal, key, warm=False,
                                           hold=self._near_goal(observation, goal),
-                                          controls=controls)
+                                          controls=controls, rewards=rewards)
             state = state.replace(plan=plan)
         return state
 
@@ -319,14 +329,20 @@ class DecisionStack:
                              rewards=roll(rewards), actions=roll(state.actions))
 
     def _observation_plan(self, params, state: PlannerState, goal, key, warm: bool,
-                          hold: jax.Array, controls: PlanControls | None = None) -> jax.Array:
-        """[H, obs_dim]: the observation module's plan; the first q + 1 entries are real."""
+                          hold: jax.Array, controls: PlanControls | None = None,
+                          rewards: jax.Array | None = None) -> jax.Array:
+        """[H, obs_dim]: the observation module's plan; the first q + 1 entries are real.
+
+        rewards: [L] the context window's rewards (real past ones, then the reward module's
+        plan) that an "rsa" observation module is conditioned on; None under "sra"."""
         cfg = self.config
         horizon, p = cfg.obs_horizon, jnp.minimum(state.t, cfg.context_history)
         q = jnp.minimum(state.t, cfg.obs_history)
         # Plan position i <- context position p - q + i (the real history), placeholders after.
         source = jnp.clip(p - q + jnp.arange(horizon), 0, cfg.context_length - 1)
         values = jnp.where((jnp.arange(horizon) <= q)[:, None], state.observations[source], 0.0)
+        # The same mapping for the rewards an "rsa" module reads (it masks those it never knows).
+        plan_rewards = jnp.zeros((horizon,)) if rewards is None else rewards[source]
         extra_mask = extra_values = None
         if cfg.goal_inpaint:
             count = 1 + jnp.floor(state.t * cfg.progressive_goal_rate).astype(jnp.int32)
@@ -341,7 +357,7 @@ class DecisionStack:
         if warm:
             window_start = jnp.maximum(state.t - cfg.obs_history, 0)
             previous, shift = state.plan[None], window_start - state.plan_start
-        context = Context(observations=values[None], rewards=jnp.zeros((1, horizon)),
+        context = Context(observations=values[None], rewards=plan_rewards[None],
                           actions=jnp.zeros((1, horizon, cfg.act_dim)), goal=goal[None],
                           position=q, obs_inpaint_mask=extra_mask,
                           obs_inpaint_values=extra_values, previous_plan=previous, shift=shift,
@@ -359,27 +375,46 @@ class DecisionStack:
         target = jnp.asarray(goal, jnp.float32).reshape((cfg.goal_dim,))
         return jnp.linalg.norm(here - target) < cfg.goal_hold_radius
 
+    def _real_context(self, state: PlannerState, goal) -> Context:
+        """The context window before any module plans: real observations at positions <= p, real
+        rewards and actions before p, zeros after them."""
+        cfg = self.config
+        p = jnp.minimum(state.t, cfg.context_history)
+        index = jnp.arange(cfg.context_length)
+        observations = jnp.where((index <= p)[:, None], state.observations, 0.0)
+        rewards = jnp.where(index < p, state.rewards, 0.0)
+        actions = jnp.where((index < p)[:, None], state.actions, 0.0)
+        return Context(observations=observations[None], rewards=rewards[None],
+                       actions=actions[None], goal=goal[None], position=p)
+
+    def _reward_plan(self, params, context: Context, key,
+                     controls: PlanControls | None = None) -> jax.Array:
+        """[1, L]: the reward module's rewards over the context window (real before p)."""
+        return self.modules["reward"].sample(
+            params["reward"], context.replace(**self._sampling(controls, "reward")), key)
+
     def _replan(self, params, state: PlannerState, goal, key, hold,
                 controls: PlanControls | None = None) -> PlannerState:
         cfg = self.config
         obs_key, reward_key, action_key = jax.random.split(key, 3)
+        rewards_first = cfg.ordering == "rsa"
+        context = self._real_context(state, goal)
+        if rewards_first:
+            context = context.replace(rewards=self._reward_plan(params, context, reward_key,
+                                                                controls))
         warm = cfg.observation.diffusion.warm_start_steps > 0
         plan = self._observation_plan(params, state, goal, obs_key, warm=warm, hold=hold,
-                                      controls=controls)
+                                      controls=controls,
+                                      rewards=context.rewards[0] if rewards_first else None)
         length, p = cfg.context_length, jnp.minimum(state.t, cfg.context_history)
         q = jnp.minimum(state.t, cfg.obs_history)
         index = jnp.arange(length)
         planned = plan[jnp.clip(q + index - p, 0, cfg.obs_horizon - 1)]
         observations = jnp.where((index <= p)[:, None], state.observations, planned)
-        rewards = jnp.where(index < p, state.rewards, 0.0)
-        actions = jnp.where((index < p)[:, None], state.actions, 0.0)
-        context = Context(observations=observations[None], rewards=rewards[None],
-                          actions=actions[None], goal=goal[None], position=p)
-        if "reward" in self.modules:
-            rewards = self.modules["reward"].sample(
-                params["reward"], context.replace(**self._sampling(controls, "reward")),
-                reward_key)
-            context = context.replace(rewards=rewards)
+        context = context.replace(observations=observations[None])
+        if "reward" in self.modules and not rewards_first:
+            context = context.replace(rewards=self._reward_plan(params, context, reward_key,
+                                                                controls))
         planned_actions = self.modules["action"].sample(
             params["action"], context.replace(**self._sampling(controls, "action")),
             action_key)[0]

@@ -1,13 +1,16 @@
 """D4RL locomotion, MDP and POMDP: hopper / walker2d / halfcheetah x medium / medium-replay /
-medium-expert (the paper's Tables 2 and 3, and the occlusion sensitivity table).
+medium-expert (the paper's Tables 2 and 3, the occlusion sensitivity table and the modelling-order
+ablation).
 
     dstacks run --config experiments/locomotion.py:hopper-medium                  # MDP
     dstacks run --config experiments/locomotion.py:hopper-medium,pomdp=true       # POMDP
     dstacks run --config experiments/locomotion.py:hopper-medium,budget=cpu --seeds 0,1,2
     dstacks run --config experiments/locomotion.py:walker2d-medium-replay,budget=0.01
     dstacks run --config experiments/locomotion.py:hopper-medium-expert,pomdp=first2_velocity
+    dstacks run --config experiments/locomotion.py:halfcheetah-medium-replay,ordering=rsa
 
-Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number>]'.
+Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number>]
+[,ordering=sra|rsa]'.
   pomdp: true hides the last two velocity dims (hopper 11 -> 9 observation dims, walker2d and
     halfcheetah 17 -> 15), as the main POMDP table; a preset name (last2_velocity,
     first2_velocity, middle2_velocity, first2_position) picks another occlusion. The evaluation env
@@ -16,6 +19,10 @@ Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number
     train.steps (2e6 at 1.0) and the log / checkpoint / EMA-start steps, the model kept (0.01 is
     a 20k-step run); cpu is a smaller model and run sized for one table cell (3 training seeds in
     one program, 15 evaluation episodes each) on a 2-core CPU, below.
+  ordering: sra (the default, the paper's) models observations, then rewards, then actions; rsa
+    (the appendix's ordering ablation, on halfcheetah-medium-replay) plans the rewards first
+    from the real history and the target return, then the observations conditioned on them
+    (stack.ordering). It combines with pomdp and budget.
 
 Stack (paper): diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, guidance 1.8 / 2.2,
 temperature 0.1 / 0.5 for MDP / POMDP, horizon 100), transformer reward and action modules over
@@ -52,14 +59,16 @@ CPU_MINUTES = 11
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
-    args = paper_recipes.parse_arg(arg, ("dataset",), {"pomdp": "false", "budget": "paper"})
+    args = paper_recipes.parse_arg(arg, ("dataset",),
+                                   {"pomdp": "false", "budget": "paper", "ordering": "sra"})
     env, dataset = paper_recipes.split_dataset_name(args["dataset"])
     pomdp = {"true": True, "1": True, "false": False, "0": False, "": False}.get(
         args["pomdp"].lower(), args["pomdp"])
     if args["budget"] == "cpu":
-        return cpu_config(env, dataset, pomdp=pomdp)
+        return cpu_config(env, dataset, pomdp=pomdp, ordering=args["ordering"])
     return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp,
-                                    budget=paper_budget(args["budget"]))
+                                    budget=paper_budget(args["budget"]),
+                                    ordering=args["ordering"])
 
 
 def paper_budget(text: str) -> float:

@@ -2,20 +2,21 @@
 the paper's sizes, carries the paper's hyper-parameters, and trains one step at tiny sizes.
 
 What runs where (compile time dominates on the CPU):
-- Parse checks, for EVERY argument of every file (18 locomotion, 6 Maze2D, the 18 arch-grid
-  combinations, 6 compositional, ablation variants): get_config(arg) builds, parse_experiment
-  accepts it, and build_stack_config validates the full-size stack against a synthetic dataset
-  of the env's sizes (hopper 11 / 3, walker2d and halfcheetah 17 / 6, POMDP 2 dims fewer, Maze2D
-  4 / 2 with goals).
+- Parse checks, for EVERY argument of every file (18 locomotion and the ordering ablation,
+  6 Maze2D, the 18 arch-grid combinations, 6 compositional, ablation variants): get_config(arg)
+  builds, parse_experiment accepts it, and build_stack_config validates the full-size stack
+  against a synthetic dataset of the env's sizes (hopper 11 / 3, walker2d and halfcheetah 17 / 6,
+  POMDP 2 dims fewer, Maze2D 4 / 2 with goals).
 - One training step, for a representative subset (ONE_STEP_CASES: at least one config per file;
   together they cover every module kind in every role, MDP and POMDP, return and goal
-  conditioning, use_reward on and off): the config is shrunk in the test (U-Net width, denoising
-  steps, transformer / MLP sizes, horizon and context, batch), the synthetic dataset goes through
-  the experiment path (POMDP occlusion, normalisers, windows), and one fused train step must give
-  finite losses and move every module's parameters. Steps are compiled once per distinct shrunk
-  (StackConfig, TrainConfig) and shared (module-scoped cache): the compositional case shrinks to
-  the Maze2D stack (its env variant only matters at evaluation), so it reuses that step (asserted).
-  Five compilations in all; every other argument is parse-checked only.
+  conditioning, use_reward on and off, both orderings): the config is shrunk in the test (U-Net
+  width, denoising steps, transformer / MLP sizes, horizon and context, batch), the synthetic
+  dataset goes through the experiment path (POMDP occlusion, normalisers, windows), and one fused
+  train step must give finite losses and move every module's parameters. Steps are compiled once
+  per distinct shrunk (StackConfig, TrainConfig) and shared (module-scoped cache): the
+  compositional case shrinks to the Maze2D stack (its env variant only matters at evaluation), so
+  it reuses that step (asserted). Six compilations in all; every other argument is parse-checked
+  only.
 """
 
 from __future__ import annotations
@@ -65,6 +66,8 @@ ALL_CASES = (
     + [("maze2d", "medium,multi_goal=true,budget=cpu")]
     + [("locomotion", f"{name},budget=cpu") for name in LOCOMOTION]
     + [("locomotion", "hopper-medium,pomdp=true,budget=cpu")]
+    + [("locomotion", f"halfcheetah-medium-replay,ordering={o}{b}")
+       for o in ("sra", "rsa") for b in ("", ",budget=cpu")]
     + [("quickstart", None)]
 )
 ONE_STEP_CASES = [
@@ -76,6 +79,7 @@ ONE_STEP_CASES = [
     ("arch_grid", "diffusion,mlp,diffusion"),                # MLP reward, diffusion action
     ("reward_ablation",                                      # GPT obs, MLP action, no rewards
      "hopper-medium,use_reward=false,pomdp=true,observation=transformer,action=mlp"),
+    ("locomotion", "halfcheetah-medium-replay,ordering=rsa"),  # rewards planned first
 ]
 # Cases whose shrunk stack equals an earlier case's: they reuse its compiled step.
 SHARED_STEP = {("compositional", "reflect_x,dense"): ("maze2d", "umaze,multi_goal=true")}
@@ -143,6 +147,20 @@ def test_maze2d_horizons_and_goals():
     assert not single.env.multi_goal and single.data.num_steps == 0  # D4RL's size
 
 
+@pytest.mark.parametrize("budget", ["", ",budget=cpu"])
+def test_ordering_switch_changes_only_the_stack_ordering(budget):
+    base = "halfcheetah-medium-replay" + budget
+    default = get_config("locomotion", base)
+    sra = get_config("locomotion", base + ",ordering=sra")
+    rsa = get_config("locomotion", base + ",ordering=rsa")
+    assert default.to_dict() == sra.to_dict() and sra.stack.ordering == "sra"
+    assert rsa.stack.ordering == "rsa"
+    rsa.stack.ordering = "sra"
+    assert rsa.to_dict() == sra.to_dict()
+    experiment, _ = parse_experiment(get_config("locomotion", base + ",ordering=rsa"))
+    assert experiment.eval.target_return == 0.4  # the dataset's target, as the S, R, A run
+
+
 def test_ablation_and_compositional_switches():
     without, stack = parse_experiment(get_config("reward_ablation", "hopper-medium"))
     assert stack["use_reward"] is False and stack["action"]["kind"] == "transformer"
@@ -203,6 +221,7 @@ def test_named_budgets():
     ("maze2d", "umaze,budget=gpu", "budget"),
     ("locomotion", "hopper-medium,pomdp=last3", "pomdp"),
     ("locomotion", "hopper-medium,stepz=3", "stepz"),
+    ("locomotion", "halfcheetah-medium-replay,ordering=ars", "ordering"),
     ("maze2d", "tiny", "maze"),
     ("maze2d", "umaze,multi_goal=maybe", "multi_goal"),
     ("arch_grid", "diffusion,transformer,gan", "action"),

@@ -122,3 +122,17 @@ def test_dstacks_report_command(tmp_path):
                           str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")],
                          capture_output=True, text=True, cwd=root, timeout=300)
     assert bad.returncode == 2 and "is not a directory" in bad.stderr
+
+
+def test_rsa_ordering_is_another_method(tmp_path):
+    rsa = _config(0)
+    rsa["stack"]["ordering"] = "rsa"
+    sra = _config(1)
+    sra["stack"]["ordering"] = "sra"
+    _run(tmp_path, "rsa", rsa, [30.0])
+    _run(tmp_path, "sra", sra, [40.0])
+    _run(tmp_path, "before_the_option", _config(2), [50.0])
+    record = report.write_report([str(tmp_path)], str(tmp_path / "out"))
+    methods = {r["method"]: r["seeds"] for r in record["rows"]}
+    assert methods == {"diffusion/transformer/transformer [order RSA]": [0],
+                       "diffusion/transformer/transformer": [1, 2]}

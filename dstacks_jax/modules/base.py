@@ -51,7 +51,8 @@ class Context:
     observations: [B, L, obs_dim]; rewards: [B, L]; actions: [B, L, act_dim]; goal: [B, goal_dim].
     position: int32 scalar, the index of the current step: observations at indices <= position are
     real, rewards and actions at indices < position are real; later entries are placeholders or
-    the plans of earlier modules.
+    the plans of earlier modules (under ordering "rsa" the observation module's `rewards` are the
+    reward module's plan, mapped to the plan positions).
     obs_inpaint_mask / obs_inpaint_values: [B, L, obs_dim], extra fixed observation entries for a
     diffusion observation module (e.g. the goal at the final positions), on top of the history.
     previous_plan: [B, L, obs_dim] plan of the last call, for warm-started diffusion; shift: how

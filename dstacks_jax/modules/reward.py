@@ -3,6 +3,11 @@
 transformer: encoder over [o_j, G] per step, causal decoder over past rewards, sampled
 autoregressively from the current position. mlp: r_j = f(o_j, G), no context.
 diffusion: a U-Net over [o, r] with the observations and the real past rewards inpainted.
+
+Under ordering "rsa" the module plans first, P(r | o_{<=t}, G): it sees the observations only up
+to the current position (zeroed after it, with a flag channel saying which are real), and trains
+on a random current position as the planner meets them. The mlp has no context to read the
+history through, so configs.validate_stack refuses it under "rsa".
 """
 
 from __future__ import annotations
@@ -28,6 +33,28 @@ def encoder_tokens(observations: jax.Array, goal: jax.Array) -> jax.Array:
     return jnp.concatenate([observations, _broadcast_goal(goal, observations.shape[1])], axis=-1)
 
 
+def observation_features(cfg: StackConfig, observations: jax.Array,
+                         position: jax.Array) -> jax.Array:
+    """What the module reads of the observations [B, L, obs_dim]: all of them under "sra" (the
+    planned ones included); under "rsa" [o_j, 1] at j <= position ([B] or scalar) and [0, 0]
+    after it -> [B, L, observation_feature_dim(cfg)]."""
+    if cfg.ordering == "sra":
+        return observations
+    known = jnp.arange(observations.shape[1])[None, :] <= jnp.reshape(position, (-1, 1))
+    known = jnp.broadcast_to(known, observations.shape[:2])[..., None]
+    return jnp.concatenate([jnp.where(known, observations, 0.0),
+                            known.astype(observations.dtype)], axis=-1)
+
+
+def observation_feature_dim(cfg: StackConfig) -> int:
+    return cfg.obs_dim + (1 if cfg.ordering == "rsa" else 0)
+
+
+def _training_position(cfg: StackConfig, batch: int, key: jax.Array) -> jax.Array:
+    """[B] current positions to train on: every one the planner meets (0..context_history)."""
+    return jax.random.randint(key, (batch,), 0, cfg.context_history + 1)
+
+
 def make_reward_transformer(cfg: StackConfig) -> Module:
     length, tcfg = cfg.context_length, cfg.reward.transformer
     net = EncoderDecoderTransformer(
@@ -37,19 +64,25 @@ def make_reward_transformer(cfg: StackConfig) -> Module:
         dtype=dtype_from_name(cfg.reward.compute_dtype))
 
     def init(key):
-        return net.init(key, jnp.zeros((1, length, cfg.obs_dim + cfg.goal_dim)),
+        return net.init(key, jnp.zeros((1, length, observation_feature_dim(cfg) + cfg.goal_dim)),
                         jnp.zeros((1, length, 1)))
 
     def loss(params, window: Window, key):
         window = window.truncate(length)
         rewards = window.rewards[..., None]
-        out = net.apply(params, encoder_tokens(window.observations, window.goal),
+        observations = window.observations
+        if cfg.ordering == "rsa":
+            position_key, key = jax.random.split(key)
+            position = _training_position(cfg, observations.shape[0], position_key)
+            observations = observation_features(cfg, observations, position)
+        out = net.apply(params, encoder_tokens(observations, window.goal),
                         shift_right(rewards), deterministic=False, rngs={"dropout": key})
         value = weighted_mse(out.astype(jnp.float32), rewards, window.valid)
         return value, {"mse": value}
 
     def sample(params, context: Context, key):
-        tokens = encoder_tokens(context.observations, context.goal)
+        observations = observation_features(cfg, context.observations, context.position)
+        tokens = encoder_tokens(observations, context.goal)
 
         def predict(buffer, _):
             return net.apply(params, tokens, shift_right(buffer)).astype(buffer.dtype)
@@ -86,27 +119,30 @@ def make_reward_mlp(cfg: StackConfig) -> Module:
 
 
 def make_reward_diffusion(cfg: StackConfig) -> Module:
-    length, obs_dim = cfg.context_length, cfg.obs_dim
-    model = make_sequence_diffusion(cfg.reward, obs_dim + 1, length, cfg.goal_dim)
+    length, feature_dim = cfg.context_length, observation_feature_dim(cfg)
+    model = make_sequence_diffusion(cfg.reward, feature_dim + 1, length, cfg.goal_dim)
 
     def fixed_entries(batch: int, position: jax.Array) -> jax.Array:
-        """Observations everywhere, rewards before `position` ([B] or scalar)."""
+        """Observation features everywhere, rewards before `position` ([B] or scalar)."""
         past = jnp.arange(length)[None, :] < jnp.reshape(position, (-1, 1))
         past = jnp.broadcast_to(past, (batch, length))[..., None]
-        obs = jnp.ones((batch, length, obs_dim), bool)
+        obs = jnp.ones((batch, length, feature_dim), bool)
         return jnp.concatenate([obs, past], axis=-1)
 
     def loss(params, window: Window, key):
         window = window.truncate(length)
         batch = window.observations.shape[0]
         position_key, loss_key = jax.random.split(key)
-        position = jax.random.randint(position_key, (batch,), 0, cfg.context_history + 1)
-        x0 = jnp.concatenate([window.observations, window.rewards[..., None]], axis=-1)
+        position = _training_position(cfg, batch, position_key)
+        x0 = jnp.concatenate([observation_features(cfg, window.observations, position),
+                              window.rewards[..., None]], axis=-1)
         weights = jnp.broadcast_to(window.valid[..., None], x0.shape)
         return model.loss(params, x0, window.goal, fixed_entries(batch, position), weights, loss_key)
 
     def sample(params, context: Context, key):
-        values = jnp.concatenate([context.observations, context.rewards[..., None]], axis=-1)
+        values = jnp.concatenate(
+            [observation_features(cfg, context.observations, context.position),
+             context.rewards[..., None]], axis=-1)
         fixed = fixed_entries(values.shape[0], context.position)
         return model.sample(params, values, fixed, context.goal, key,
                             guidance_weight=context.guidance_weight,
