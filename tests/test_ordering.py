@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from dstacks_jax import checkpoints, configs
-from dstacks_jax.checkpoints import load_checkpoint, save_checkpoint
+from dstacks_jax.checkpoints import (CheckpointError, load_checkpoint, load_stack_from_modules,
+                                     save_checkpoint)
 from dstacks_jax.configs import (ConfigError, StackConfig, UnetConfig, from_dict, to_dict,
                                  validate_stack)
 from dstacks_jax.modules import Window, make_module
@@ -97,6 +98,23 @@ def test_checkpoint_from_before_the_option_loads_as_sra(tmp_path, monkeypatch, k
     monkeypatch.undo()
     loaded, _, _, meta = load_checkpoint(str(tmp_path))
     assert "ordering" not in meta["stack"] and loaded.config.ordering == "sra"
+
+
+@pytest.mark.slow  # two checkpoints written, six read: about 20 s on 2 cores
+def test_combined_checkpoints_take_the_observation_modules_ordering(tmp_path, key):
+    sra = _config(observation="transformer", reward="transformer", action="mlp")
+    normalizers = tiny_dataset(sra).normalizers
+    train_cfg = tiny_train_config()
+    for cfg in (sra, dataclasses.replace(sra, ordering="rsa")):
+        stack = DecisionStack(cfg, normalizers)
+        save_checkpoint(str(tmp_path / cfg.ordering), init_train_state(stack, train_cfg, key),
+                        stack, train_cfg)
+    rsa_dir, sra_dir = str(tmp_path / "rsa"), str(tmp_path / "sra")
+    stack, _ = load_stack_from_modules({"observation": rsa_dir, "reward": rsa_dir,
+                                        "action": sra_dir})
+    assert stack.config.ordering == "rsa"
+    with pytest.raises(CheckpointError, match="stack.ordering='sra' differs from 'rsa'"):
+        load_stack_from_modules({"observation": rsa_dir, "reward": sra_dir, "action": sra_dir})
 
 
 # ---------------------------------------------------------------------------------------------
