@@ -153,3 +153,18 @@ def test_killed_checkpoint_series_leaves_a_complete_latest_step(tmp_path):
         record("kill-checkpoint-series", "delay in [0, 3] s", "no checkpoint yet")
     assert seen_absent + seen_complete == kills
     write_report()
+
+
+def test_next_write_removes_partial_files_of_killed_writers(tmp_path):
+    from dstacks_jax.data.hdf5 import remove_stale_partials
+
+    target = tmp_path / "data.hdf5"
+    finished = subprocess.Popen([sys.executable, "-c", "pass"])
+    finished.wait()  # its PID names a writer that no longer exists
+    stale = tmp_path / f"data.hdf5.partial-{finished.pid}"
+    live = tmp_path / f"data.hdf5.partial-{os.getppid()}"
+    unrelated = tmp_path / "other.hdf5.partial-1"
+    for path in (stale, live, unrelated):
+        path.write_bytes(b"partial")
+    assert remove_stale_partials(str(target)) == [str(stale)]
+    assert live.exists() and unrelated.exists() and not stale.exists()

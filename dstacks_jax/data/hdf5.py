@@ -208,6 +208,7 @@ def write_d4rl_hdf5_atomic(path: str | os.PathLike, episodes: Episodes,
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
+    remove_stale_partials(path)
     partial = f"{path}.partial-{os.getpid()}"
     try:
         write_d4rl_hdf5(partial, episodes, metadata)
@@ -217,6 +218,33 @@ def write_d4rl_hdf5_atomic(path: str | os.PathLike, episodes: Episodes,
     finally:
         if os.path.exists(partial):
             os.remove(partial)
+
+
+def remove_stale_partials(path: str) -> list[str]:
+    """Deletes `path.partial-<pid>` files left by writers that were killed (their process no
+    longer exists); a live writer's file is kept. Returns the files deleted."""
+    directory, prefix = os.path.dirname(os.path.abspath(path)), os.path.basename(path) + ".partial-"
+    removed = []
+    for name in os.listdir(directory):
+        pid_text = name[len(prefix):] if name.startswith(prefix) else ""
+        if not pid_text.isdigit() or _process_alive(int(pid_text)):
+            continue
+        try:
+            os.remove(os.path.join(directory, name))
+            removed.append(os.path.join(directory, name))
+        except FileNotFoundError:  # another writer cleaned it up first
+            pass
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
 
 
 def _fsync_file(path: str) -> None:
