@@ -69,7 +69,7 @@ def test_claims_held_and_not_held(tmp_path):
 
 
 def test_claim_fails_when_bc_wins_and_missing_columns_are_not_run(tmp_path):
-    runs = _cells(tmp_path, {"stack": ([50.0, 55.0], 0.0), "bc": ([60.0, 62.0], None)})
+    runs = _cells(tmp_path, {"stack": ([50.0, 55.0, 52.0], 0.0), "bc": ([60.0, 62.0, 61.0], None)})
     table = rt.TABLES[0]
     _, record = rt.render(table, rt.table_cells(table, runs))
     claims = _claims(record)
@@ -100,3 +100,11 @@ def test_committed_tables_are_up_to_date():
     if not os.path.isdir(runs_dir):
         pytest.skip("no committed reproduction runs")
     assert rt.check(runs_dir, os.path.join(ROOT, rt.OUT_DIR)) == []
+
+
+def test_cells_with_too_few_seeds_are_marked_and_test_no_claim(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0), "bc": ([95.0], None)})
+    table = rt.TABLES[0]
+    text, record = rt.render(table, rt.table_cells(table, runs))
+    assert "95.0 +- n/a (1 seed: too few)" in text
+    assert _claims(record)["Decision Stacks beats BC on every dataset"] == "not run"

@@ -41,6 +41,8 @@ CELL_FILE = "cell.json"
 # A Maze2D plan "removes the detour" when at most this fraction of the episodes that reached the
 # goal left its radius again afterwards.
 DETOUR_FREE_LEFT_FRACTION = 0.1
+# A cell needs this many training seeds; one with fewer is shown, marked, and tests no claim.
+MIN_SEEDS = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +73,9 @@ def _fmt(cell: dict | None) -> str:
     if cell is None:
         return "not run"
     err = "n/a" if cell["score_stderr"] is None else f"{cell['score_stderr']:.1f}"
-    return f"{cell['score_mean']:.1f} +- {err}"
+    seeds = cell["num_seeds"]
+    short = f" ({seeds} seed{'s' if seeds > 1 else ''}: too few)" if seeds < MIN_SEEDS else ""
+    return f"{cell['score_mean']:.1f} +- {err}{short}"
 
 
 def _pairs(cells: dict, a: str, b: str) -> list[tuple[str, dict, dict]]:
@@ -243,6 +247,11 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
     return copied
 
 
+def full_cells(cells: dict) -> dict:
+    """The cells with at least MIN_SEEDS training seeds: the ones a claim may use."""
+    return {key: cell for key, cell in cells.items() if cell["num_seeds"] >= MIN_SEEDS}
+
+
 def table_cells(table: Table, runs_dir: str) -> dict:
     """{(dataset, column key): report row} of the cells present."""
     cells = {}
@@ -265,7 +274,7 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
     """(markdown, JSON record) of one table."""
     datasets = [d for d in table.datasets if any((d, c.key) in cells for c in table.columns)]
     columns = [c for c in table.columns if any((d, c.key) in cells for d in table.datasets)]
-    claims = [(claim.text, *claim.check(cells)) for claim in table.claims]
+    claims = [(claim.text, *claim.check(full_cells(cells))) for claim in table.claims]
     rows = list(cells.values())
     budgets = sorted({b for r in rows for b in r["budget"]})
     devices = sorted({d for r in rows for d in r["devices"]})
