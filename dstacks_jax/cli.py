@@ -217,10 +217,11 @@ def _evaluate_workdir(options: Options, stack=None, params=None, step=None) -> N
     from dstacks_jax.experiment.spec import parse_experiment
 
     workdir = options.workdir
-    experiment, _ = parse_experiment(options.config)
+    experiment, stack_fields = parse_experiment(options.config)
     if stack is None:
         stack, state, _, meta = load_checkpoint(os.path.join(workdir, "checkpoints"))
         params, step = stack_params(state, experiment.eval.use_ema), meta["step"]
+    stack = _with_planner_settings(stack, stack_fields)
     report = evaluate_stack(stack, params, experiment, workdir, step, progress=options.progress)
     print(f"{report['env']}: normalised score {report['score_mean']:.1f} "
           f"+- {report['score_stderr']:.1f} over {report['num_episodes']} episodes "
@@ -237,7 +238,7 @@ def _evaluate_seeds(options: Options, stack=None, params=None, step=None) -> Non
     from dstacks_jax.experiment.spec import parse_experiment
     from dstacks_jax.train import stack_seed_states
 
-    experiment, _ = parse_experiment(options.config)
+    experiment, stack_fields = parse_experiment(options.config)
     workdirs = seed_workdirs(options.workdir, options.seeds)
     if stack is None:
         loaded = [load_checkpoint(os.path.join(w, "checkpoints")) for w in workdirs]
@@ -249,6 +250,7 @@ def _evaluate_seeds(options: Options, stack=None, params=None, step=None) -> Non
         stack, step = loaded[0][0], steps[0]
         params = stack_params(stack_seed_states([state for _, state, _, _ in loaded]),
                               experiment.eval.use_ema)
+    stack = _with_planner_settings(stack, stack_fields)
     reports = evaluate_stack_seeds(stack, params, experiment, options.seeds, workdirs, step)
     for report, workdir in zip(reports, workdirs):
         print(f"{report['env']} seed {report['seed']}: normalised score "
@@ -256,6 +258,21 @@ def _evaluate_seeds(options: Options, stack=None, params=None, step=None) -> Non
               f"{report['num_episodes']} episodes; {os.path.join(workdir, 'eval.json')}")
     print(f"{len(reports)} seeds in one rollout: {reports[0]['wall_time_s']:.0f} s, "
           f"{reports[0]['backend']} physics")
+
+
+def _with_planner_settings(stack, stack_fields: dict):
+    """The stack to evaluate: the checkpoint's, with the config's planner settings (goal schedule,
+    observation sampler); says on stderr what changed and which other settings of the config the
+    checkpoint overrides."""
+    from dstacks_jax.experiment.evaluation import with_planner_settings
+
+    stack, changed, ignored = with_planner_settings(stack, stack_fields)
+    for line in changed:
+        print(f"evaluate: planner setting from the config: {line}", file=sys.stderr)
+    for line in ignored:
+        print(f"evaluate: the checkpoint's {line} is used: only planner settings can change "
+              f"after training", file=sys.stderr)
+    return stack
 
 
 def _is_baseline(options: Options) -> bool:

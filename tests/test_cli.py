@@ -89,6 +89,15 @@ def test_run_writes_every_output_and_resumes(tmp_path):
                         data_dir=tmp_path / "data")
     assert combined.returncode == 0, combined.stderr[-3000:]
     assert len(json.loads((tmp_path / "mix" / "eval.json").read_text())["scores"]) == 3
+    # Evaluation takes planner settings from the config and says so; a trained shape it cannot
+    # change stays the checkpoint's, and it says that too.
+    tried = _dstacks("evaluate", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,
+                     "--config.stack.goal_hold_radius=0.0",
+                     "--config.stack.observation.unet.dim=16", "--noprogress",
+                     data_dir=tmp_path / "data")
+    assert tried.returncode == 0, tried.stderr[-3000:]
+    assert "planner setting from the config: stack.goal_hold_radius: 0.5 -> 0.0" in tried.stderr
+    assert "the checkpoint's stack.observation.unet.dim=8 (the config says 16)" in tried.stderr
 
 
 def test_config_typo_and_missing_dataset_exit_with_code_2(tmp_path):

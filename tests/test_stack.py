@@ -275,3 +275,25 @@ def test_observation_loss_discount_reweights_plan_positions(key):
         with pytest.raises(ConfigError, match="loss_discount"):
             _build(dataclasses.replace(tiny_stack_config(),
                                        observation=tiny_module("diffusion", loss_discount=bad)))
+
+
+def test_evaluation_takes_planner_settings_from_the_config_and_keeps_the_rest():
+    from dstacks_jax.experiment.evaluation import with_planner_settings
+
+    stack, _ = _build(tiny_stack_config())
+    fields = {"progressive_goal_rate": 0.5, "goal_hold_radius": 0.0,
+              "observation": {"kind": "diffusion",
+                              "diffusion": {"temperature": 0.1, "warm_start_steps": 2},
+                              "unet": {"dim": 99}}}
+    planned, changed, ignored = with_planner_settings(stack, fields)
+    assert planned.config.progressive_goal_rate == 0.5
+    assert planned.config.observation.diffusion.temperature == 0.1
+    assert planned.config.observation.diffusion.warm_start_steps == 2
+    assert planned.config.observation.unet == stack.config.observation.unet  # a trained shape
+    assert planned.normalizers is stack.normalizers
+    assert len(changed) == 3 and any("progressive_goal_rate" in c for c in changed)
+    assert ignored == [f"stack.observation.unet.dim={stack.config.observation.unet.dim!r} "
+                       f"(the config says 99)"]
+    assert stack.config.progressive_goal_rate != 0.5  # the checkpoint's stack is not changed
+    same, changed, ignored = with_planner_settings(stack, {"goal_hold_radius": 0.0})
+    assert same is stack and changed == [] and ignored == []

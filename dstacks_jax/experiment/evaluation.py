@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -44,6 +45,67 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     if workdir is not None:
         write_evaluation(workdir, experiment, result, report)
     return report
+
+
+# Stack settings that only the planner reads (no trained parameter depends on them). Evaluating a
+# checkpoint takes them from the experiment config, so a goal schedule or a sampler can be tried
+# on trained weights; every other stack setting is the checkpoint's.
+PLANNER_STACK_FIELDS = ("progressive_goal_rate", "goal_hold_radius")
+PLANNER_DIFFUSION_FIELDS = ("sampler", "ddim_steps", "warm_start_steps", "temperature",
+                            "guidance_weight")
+
+
+def with_planner_settings(stack: DecisionStack, stack_fields: dict
+                          ) -> tuple[DecisionStack, list[str], list[str]]:
+    """(the stack with the experiment's planner settings, the settings changed, the other stack
+    settings where the experiment differs from the checkpoint, whose values stay the checkpoint's).
+
+    stack_fields: the experiment's stack section (`parse_experiment`). Planner settings are
+    PLANNER_STACK_FIELDS and the observation module's PLANNER_DIFFUSION_FIELDS."""
+    from dstacks_jax.configs import to_dict, validate_stack
+
+    current = to_dict(stack.config)
+    wanted = json.loads(json.dumps(stack_fields))
+    changed, ignored = [], []
+    top, diffusion = {}, {}
+    current = _flatten(current)
+    for key, value in _flatten(wanted).items():
+        have = current.get(key, _MISSING)
+        if have is _MISSING or have == value:
+            continue
+        name = f"stack.{key}"
+        if key in PLANNER_STACK_FIELDS:
+            top[key] = value
+        elif key.startswith("observation.diffusion.") and \
+                key.rsplit(".", 1)[1] in PLANNER_DIFFUSION_FIELDS:
+            diffusion[key.rsplit(".", 1)[1]] = value
+        else:
+            ignored.append(f"{name}={have!r} (the config says {value!r})")
+            continue
+        changed.append(f"{name}: {have!r} -> {value!r}")
+    if not changed:
+        return stack, changed, ignored
+    config = stack.config
+    if diffusion:
+        observation = dataclasses.replace(
+            config.observation,
+            diffusion=dataclasses.replace(config.observation.diffusion, **diffusion))
+        config = dataclasses.replace(config, observation=observation)
+    config = validate_stack(dataclasses.replace(config, **top))
+    return DecisionStack(config, stack.normalizers), changed, ignored
+
+
+_MISSING = object()
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def check_env_fits(env, stack: DecisionStack, experiment: ExperimentConfig) -> None:
