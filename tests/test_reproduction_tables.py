@@ -108,3 +108,10 @@ def test_cells_with_too_few_seeds_are_marked_and_test_no_claim(tmp_path):
     text, record = rt.render(table, rt.table_cells(table, runs))
     assert "95.0 +- n/a (1 seed: too few)" in text
     assert _claims(record)["Decision Stacks beats BC on every dataset"] == "not run"
+
+
+def test_leaving_the_goal_fails_the_detour_claim_without_a_comparison_cell(tmp_path):
+    runs = _cells(tmp_path, {"stack_progressive_only": ([70.0, 80.0, 90.0], 1.0)})
+    table = rt.TABLES[0]
+    _, record = rt.render(table, rt.table_cells(table, runs))
+    assert _claims(record)["progressive conditioning removes the Maze2D detour"] == "did not hold"

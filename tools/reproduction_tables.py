@@ -67,6 +67,7 @@ class Table:
     columns: tuple[Column, ...]
     claims: tuple[Claim, ...]
     arg: Callable[[str], str]  # dataset -> the experiment file's argument
+    notes: tuple[str, ...] = ()  # printed under the claims
 
 
 def _fmt(cell: dict | None) -> str:
@@ -127,6 +128,15 @@ def best_average(a: str, others: Sequence[str], names: dict) -> Callable[[dict],
 def removes_detour(with_key: str, without_key: str,
                    names: dict) -> Callable[[dict], tuple[str, str]]:
     def check(cells):
+        # Leaving the goal too often fails the claim with or without the comparison cell.
+        failed = [(d, cell) for (d, k), cell in sorted(cells.items()) if k == with_key
+                  and cell["left_fraction"] is not None
+                  and cell["left_fraction"] > DETOUR_FREE_LEFT_FRACTION]
+        if failed:
+            return "did not hold", "; ".join(
+                f"{d}: with it, {cell['left_fraction']:.0%} of the episodes that reached the goal "
+                f"left its radius again (at most {DETOUR_FREE_LEFT_FRACTION:.0%} counts as "
+                f"removed)" for d, cell in failed)
         pairs = [(d, x, y) for d, x, y in _pairs(cells, with_key, without_key)
                  if x["left_fraction"] is not None and y["left_fraction"] is not None]
         if not pairs:
@@ -188,7 +198,14 @@ TABLES = (
                  removes_detour("stack_progressive_only", "stack_no_goal_schedule", _MAZE_NAMES)),
            Claim("goal hold (ours) removes the Maze2D detour",
                  removes_detour("stack", "stack_no_goal_schedule", _MAZE_NAMES))),
-          arg=lambda dataset: dataset.split("-", 1)[1]),
+          arg=lambda dataset: dataset.split("-", 1)[1],
+          notes=("BC here has the table's 1,500 optimiser steps; its recipe runs 1M, and at the "
+                 "stack's wall time (hundreds of thousands of steps) it scores far higher "
+                 "(`dstacks_jax.baselines.compare`, the quickstart's comparison).",
+                 "The stack's low seeds fail in its transformer action module, which does not "
+                 "hold the ball at the goal: `results/maze2d_umaze_action_module_cpu.json` plans "
+                 "the same trained observation and reward modules with an MLP inverse-dynamics "
+                 "action module, and with a faster progressive goal schedule set at evaluation.")),
     Table("locomotion-mdp", "Locomotion, MDP (the paper's Table 2)",
           "budget=cpu of experiments/locomotion.py for every method: the same dataset, the same "
           "optimiser steps, U-Nets of dim 32 x (1, 2, 4) for the diffusion methods, 3 training "
@@ -317,6 +334,8 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
             lines.append("")
     lines += ["## The paper's claims at this budget", ""]
     lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
+    if table.notes:
+        lines += ["", "## Notes", ""] + [f"- {note}" for note in table.notes]
     lines += ["", "## Commands", "",
               "Each cell, with WORK a scratch folder (then `--collect WORK`):", "", "```bash"]
     for c in table.columns:
