@@ -352,6 +352,13 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
     return "\n".join(lines), record
 
 
+def _table_files(table: Table, cells: dict) -> dict[str, str]:
+    """{file name: content} of a table's markdown and JSON (what `build` writes, `check` reads)."""
+    text, record = render(table, cells)
+    return {f"{table.name}.md": text,
+            f"{table.name}.json": json.dumps(record, indent=2, allow_nan=False) + "\n"}
+
+
 def build(runs_dir: str, out_dir: str, plots: bool = True,
           tables: Sequence[Table] = TABLES) -> dict[str, str]:
     """Writes out_dir/<table>.md / .json (and .png) for every table with at least one cell;
@@ -361,10 +368,8 @@ def build(runs_dir: str, out_dir: str, plots: bool = True,
         cells = table_cells(table, runs_dir)
         if not cells:
             continue
-        text, record = render(table, cells)
-        written[os.path.join(out_dir, f"{table.name}.md")] = text
-        written[os.path.join(out_dir, f"{table.name}.json")] = json.dumps(
-            record, indent=2, allow_nan=False) + "\n"
+        written.update({os.path.join(out_dir, name): content
+                        for name, content in _table_files(table, cells).items()})
         if plots:
             from dstacks_jax.envs.plots import plot_score_bars
 
@@ -388,10 +393,7 @@ def check(runs_dir: str, out_dir: str) -> list[str]:
         cells = table_cells(table, runs_dir)
         if not cells:
             continue
-        text, record = render(table, cells)
-        expected = {f"{table.name}.md": text,
-                    f"{table.name}.json": json.dumps(record, indent=2, allow_nan=False) + "\n"}
-        for name, content in expected.items():
+        for name, content in _table_files(table, cells).items():
             path = os.path.join(out_dir, name)
             if not os.path.exists(path) or open(path).read() != content:
                 stale.append(path)

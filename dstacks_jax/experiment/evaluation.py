@@ -64,21 +64,19 @@ def with_planner_settings(stack: DecisionStack, stack_fields: dict
     PLANNER_STACK_FIELDS and the observation module's PLANNER_DIFFUSION_FIELDS."""
     from dstacks_jax.configs import to_dict, validate_stack
 
-    current = to_dict(stack.config)
-    wanted = json.loads(json.dumps(stack_fields))
+    current = _flatten(to_dict(stack.config))
+    wanted = _flatten(json.loads(json.dumps(stack_fields)))  # tuples -> lists, as to_dict
     changed, ignored = [], []
     top, diffusion = {}, {}
-    current = _flatten(current)
-    for key, value in _flatten(wanted).items():
+    for key, value in wanted.items():
         have = current.get(key, _MISSING)
         if have is _MISSING or have == value:
             continue
-        name = f"stack.{key}"
+        name, field = f"stack.{key}", key.rsplit(".", 1)[-1]
         if key in PLANNER_STACK_FIELDS:
             top[key] = value
-        elif key.startswith("observation.diffusion.") and \
-                key.rsplit(".", 1)[1] in PLANNER_DIFFUSION_FIELDS:
-            diffusion[key.rsplit(".", 1)[1]] = value
+        elif key.startswith("observation.diffusion.") and field in PLANNER_DIFFUSION_FIELDS:
+            diffusion[field] = value
         else:
             ignored.append(f"{name}={have!r} (the config says {value!r})")
             continue
