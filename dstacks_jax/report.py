@@ -88,13 +88,30 @@ def load_run(directory: str) -> dict:
         raise ReportError(f"{os.path.join(directory, EVAL_FILE)}: score_mean is {score} (an env "
                           f"without D4RL reference returns cannot be tabled)")
     return {"dir": directory, "table": table_of(config), "dataset": dataset_of(config),
-            "method": method_of(config), "seed": config.get("seed"),
+            "method": method_of(evaluated_config(config, evaluation)), "seed": config.get("seed"),
             "score": float(score), "num_episodes": int(evaluation["num_episodes"]),
             "eval_seed": evaluation.get("eval_seed"), "step": evaluation.get("step"),
             "budget": budget_of(config), "device": evaluation.get("device"),
             "versions": evaluation.get("versions"),
             "left_fraction": evaluation.get("goal_reaching", {}).get("left_fraction"),
             "arrived_fraction": evaluation.get("goal_reaching", {}).get("arrived_fraction")}
+
+
+def evaluated_config(config: dict, evaluation: dict) -> dict:
+    """config.json with the planner settings the evaluation used (eval.json's "planner"), which
+    `dstacks evaluate` may have changed from the trained run's."""
+    planner = evaluation.get("planner")
+    if not planner or not config.get("stack"):
+        return config
+    return {**config, "stack": _merged(config["stack"], planner)}
+
+
+def _merged(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for key, value in update.items():
+        out[key] = (_merged(base[key], value) if isinstance(value, dict)
+                    and isinstance(base.get(key), dict) else value)
+    return out
 
 
 def table_of(config: dict) -> str:

@@ -98,6 +98,8 @@ def test_run_writes_every_output_and_resumes(tmp_path):
     assert tried.returncode == 0, tried.stderr[-3000:]
     assert "planner setting from the config: stack.goal_hold_radius: 0.5 -> 0.0" in tried.stderr
     assert "the checkpoint's stack.observation.unet.dim=8 (the config says 16)" in tried.stderr
+    evaluated = json.loads((workdir / "eval.json").read_text())
+    assert evaluated["planner"]["goal_hold_radius"] == 0.0  # what the rollout used
 
 
 def test_config_typo_and_missing_dataset_exit_with_code_2(tmp_path):

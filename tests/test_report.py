@@ -136,3 +136,21 @@ def test_rsa_ordering_is_another_method(tmp_path):
     methods = {r["method"]: r["seeds"] for r in record["rows"]}
     assert methods == {"diffusion/transformer/transformer [order RSA]": [0],
                        "diffusion/transformer/transformer": [1, 2]}
+
+
+def test_method_is_labelled_by_the_planner_settings_the_evaluation_used(tmp_path):
+    # A checkpoint trained with progressive conditioning and evaluated without it (dstacks
+    # evaluate with --config.stack.progressive_goal_rate=0.0) is not a progressive run.
+    trained = _config(0)
+    trained["stack"].update(goal_inpaint=True, progressive_goal_rate=0.5, goal_hold_radius=0.5)
+    _run(tmp_path, "as_trained", trained, [30.0])
+    _run(tmp_path, "evaluated_without_schedule", trained, [20.0],
+         planner={"goal_inpaint": True, "progressive_goal_rate": 0.0, "goal_hold_radius": 0.0})
+    _run(tmp_path, "evaluated_without_hold", trained, [25.0],
+         planner={"goal_hold_radius": 0.0})
+    methods = {os.path.basename(r["dir"]): r["method"]
+               for r in map(report.load_run, report.find_runs([str(tmp_path)]))}
+    assert methods == {"as_trained": "diffusion/transformer/transformer [progressive, goal hold]",
+                       "evaluated_without_schedule": "diffusion/transformer/transformer",
+                       "evaluated_without_hold": "diffusion/transformer/transformer "
+                                                 "[progressive]"}

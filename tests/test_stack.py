@@ -278,7 +278,7 @@ def test_observation_loss_discount_reweights_plan_positions(key):
 
 
 def test_evaluation_takes_planner_settings_from_the_config_and_keeps_the_rest():
-    from dstacks_jax.experiment.evaluation import with_planner_settings
+    from dstacks_jax.experiment.evaluation import planner_settings, with_planner_settings
 
     stack, _ = _build(tiny_stack_config())
     fields = {"progressive_goal_rate": 0.5, "goal_hold_radius": 0.0,
@@ -297,3 +297,8 @@ def test_evaluation_takes_planner_settings_from_the_config_and_keeps_the_rest():
     assert stack.config.progressive_goal_rate != 0.5  # the checkpoint's stack is not changed
     same, changed, ignored = with_planner_settings(stack, {"goal_hold_radius": 0.0})
     assert same is stack and changed == [] and ignored == []
+    # eval.json records the settings the rollout used, not the checkpoint's.
+    recorded = planner_settings(planned)
+    assert recorded["progressive_goal_rate"] == 0.5
+    assert recorded["observation"]["diffusion"]["temperature"] == 0.1
+    assert planner_settings(stack)["progressive_goal_rate"] == stack.config.progressive_goal_rate

@@ -150,6 +150,21 @@ def removes_detour(with_key: str, without_key: str,
     return check
 
 
+MLP_KIND = "--config.stack.action.kind=mlp"
+MLP_ACTION = f"{MLP_KIND} --config.stack.progressive_goal_rate=0.5"
+
+
+def _evaluate_variant(key: str, overrides: str) -> str:
+    """The command of a column that evaluates stack_mlp's checkpoints with other planner
+    settings: copies each seed's run directory, then one `dstacks evaluate` of the seeds."""
+    return ("for s in 0 1 2; do mkdir -p {root}/{dataset}/" + key + "/seed_$s && cp -r "
+            "{root}/{dataset}/stack_mlp/seed_$s/checkpoints {root}/{dataset}/stack_mlp/seed_$s/"
+            "config.json {root}/{dataset}/stack_mlp/seed_$s/metrics.jsonl {root}/{dataset}/"
+            + key + "/seed_$s/; done; dstacks evaluate --config experiments/maze2d.py:{arg},"
+            f"budget=cpu --seeds 0,1,2 {MLP_KIND} {overrides} "
+            "--workdir {root}/{dataset}/" + key)
+
+
 MAZE2D_COLUMNS = (
     Column("stack", "DS (progressive + goal hold)",
            "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
@@ -161,6 +176,18 @@ MAZE2D_COLUMNS = (
            "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
            "--config.stack.goal_hold_radius=0.0 --config.stack.progressive_goal_rate=0.0 "
            "--workdir {root}/{dataset}/stack_no_goal_schedule"),
+    # The quickstart's planner (experiments/quickstart.py): an MLP inverse-dynamics action
+    # module and progressive conditioning at 0.5 goal positions per env step. The goal-schedule
+    # variants evaluate the same checkpoints (the schedule is a planner setting).
+    Column("stack_mlp", "DS, MLP action (progressive 0.5 + goal hold)",
+           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+           f"{MLP_ACTION} --workdir {{root}}/{{dataset}}/stack_mlp"),
+    Column("stack_mlp_progressive_only", "DS, MLP action (progressive 0.5)",
+           _evaluate_variant("stack_mlp_progressive_only", "--config.stack.progressive_goal_rate=0.5 "
+                             "--config.stack.goal_hold_radius=0.0")),
+    Column("stack_mlp_no_goal_schedule", "DS, MLP action (no progressive, no hold)",
+           _evaluate_variant("stack_mlp_no_goal_schedule", "--config.stack.progressive_goal_rate=0.0 "
+                             "--config.stack.goal_hold_radius=0.0")),
     Column("dd", "DD", "for s in 0 1 2; do dstacks run --config experiments/baselines.py:dd,"
            "{dataset},budget=cpu --config.seed=$s --workdir {root}/{dataset}/dd/seed_$s; done"),
     Column("diffuser", "Diffuser", "for s in 0 1 2; do dstacks run --config "
@@ -197,7 +224,12 @@ TABLES = (
            Claim("progressive conditioning removes the Maze2D detour",
                  removes_detour("stack_progressive_only", "stack_no_goal_schedule", _MAZE_NAMES)),
            Claim("goal hold (ours) removes the Maze2D detour",
-                 removes_detour("stack", "stack_no_goal_schedule", _MAZE_NAMES))),
+                 removes_detour("stack", "stack_no_goal_schedule", _MAZE_NAMES)),
+           Claim("Decision Stacks with an MLP action module beats BC on every dataset",
+                 beats_everywhere("stack_mlp", "bc", _MAZE_NAMES)),
+           Claim("progressive conditioning removes the Maze2D detour (MLP action module)",
+                 removes_detour("stack_mlp_progressive_only", "stack_mlp_no_goal_schedule",
+                                _MAZE_NAMES))),
           arg=lambda dataset: dataset.split("-", 1)[1],
           notes=("BC here has the table's 1,500 optimiser steps; its recipe runs 1M, and at the "
                  "stack's wall time (hundreds of thousands of steps) it scores far higher "

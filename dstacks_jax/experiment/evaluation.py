@@ -41,7 +41,7 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     with bar:
         result = run(jax.random.PRNGKey(ecfg.seed), stack.planner_inputs(params, target))
     report = evaluation_report(experiment, result, step, time.perf_counter() - start,
-                               scored_as=env.name)
+                               scored_as=env.name, planner=planner_settings(stack))
     if workdir is not None:
         write_evaluation(workdir, experiment, result, report)
     return report
@@ -116,12 +116,28 @@ def check_env_fits(env, stack: DecisionStack, experiment: ExperimentConfig) -> N
             f"({cfg.obs_dim}, {cfg.act_dim})")
 
 
+def planner_settings(stack: DecisionStack) -> dict:
+    """The planner-only settings a rollout used ({"progressive_goal_rate": ..., "observation":
+    {"diffusion": {"sampler": ...}}}, as in config.json's stack section). `dstacks evaluate`
+    may change them from the checkpoint's, so eval.json records them."""
+    from dstacks_jax.configs import to_dict
+
+    config = to_dict(stack.config)
+    settings = {key: config[key] for key in ("goal_inpaint",) + PLANNER_STACK_FIELDS}
+    diffusion = config["observation"].get("diffusion")
+    if config["observation"]["kind"] == "diffusion" and diffusion is not None:
+        settings["observation"] = {"diffusion": {key: diffusion[key]
+                                                 for key in PLANNER_DIFFUSION_FIELDS}}
+    return settings
+
+
 def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
-                      wall_time_s: float, scored_as: str) -> dict:
+                      wall_time_s: float, scored_as: str, planner: dict | None = None) -> dict:
     """The eval.json record of one EvalResult: per-episode returns, lengths and scores, their
     mean and standard error, and what produced them (training seed, evaluation seed, device,
-    library versions). scored_as: the env name whose D4RL reference returns gave the scores
-    (e.g. maze2d-umaze-dense)."""
+    library versions, and for a stack the planner settings used, `planner_settings`).
+    scored_as: the env name whose D4RL reference returns gave the scores (e.g.
+    maze2d-umaze-dense)."""
     from dstacks_jax.report import library_versions
 
     ecfg = experiment.eval
@@ -137,6 +153,8 @@ def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
         "score_mean": result.score_mean, "score_stderr": result.score_stderr,
         "return_mean": float(np.mean(result.returns)),
     }
+    if planner is not None:
+        report["planner"] = planner
     report.update(maze2d_goal_reaching(report["env"], result))
     return report
 

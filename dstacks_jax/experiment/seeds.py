@@ -105,7 +105,7 @@ def evaluate_stack_seeds(stack: DecisionStack, params: dict, experiment: Experim
     from dstacks_jax.envs.evaluate import make_sweep_evaluate
     from dstacks_jax.experiment.environment import make_experiment_env
     from dstacks_jax.experiment.evaluation import (check_env_fits, evaluation_report,
-                                                   write_evaluation)
+                                                   planner_settings, write_evaluation)
 
     seeds = check_seeds(seeds)
     if workdirs is not None and len(workdirs) != len(seeds):
@@ -128,7 +128,8 @@ def evaluate_stack_seeds(stack: DecisionStack, params: dict, experiment: Experim
     reports = []
     for index, (seed, result) in enumerate(zip(seeds, results)):
         seed_experiment = dataclasses.replace(experiment, seed=seed)
-        report = evaluation_report(seed_experiment, result, step, wall, scored_as=env.name)
+        report = evaluation_report(seed_experiment, result, step, wall, scored_as=env.name,
+                                   planner=planner_settings(stack))
         report["seeds_in_rollout"] = len(seeds)
         if workdirs is not None:
             write_evaluation(workdirs[index], seed_experiment, result, report)
