@@ -33,9 +33,12 @@ flags.DEFINE_string("budget_experiments", ";".join([
     f"{EXPERIMENTS}/locomotion.py:walker2d-medium,budget=cpu",
     f"{EXPERIMENTS}/locomotion.py:hopper-medium,pomdp=true,budget=cpu"]),
     "Experiment specs to cost, separated by ';'.")
-flags.DEFINE_string("calibration", f"{EXPERIMENTS}/quickstart.py", "The measured experiment.")
-# results/quickstart_cpu.json, official run on the idle 2-core CPU: 3,500 train steps in
-# 426.08 s; 32 episodes x 300 steps evaluated in 43.68 s.
+# The measured experiment: the umaze CPU cell's stack is the quickstart's model before its MLP
+# action module (results/quickstart_transformer_action_cpu.json, official run on the idle 2-core
+# CPU: 3,500 train steps in 426.08 s; 32 episodes x 300 steps evaluated in 43.68 s); only the run
+# length differs, which the per-step costs do not see.
+flags.DEFINE_string("calibration", f"{EXPERIMENTS}/maze2d.py:umaze,budget=cpu",
+                    "The measured experiment.")
 flags.DEFINE_float("calibration_train_step_s", 426.08 / 3500, "Its seconds per train step.")
 flags.DEFINE_float("calibration_eval_episode_step_s", 43.68 / (32 * 300),
                    "Its seconds per episode-step of batched evaluation.")

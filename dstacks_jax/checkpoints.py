@@ -285,7 +285,7 @@ def _check_structure(directory: str, step: int, stored: Any) -> None:
     source = _item_path(directory, step, "state")
     handler = ocp.StandardCheckpointHandler()
     try:
-        tree = handler.metadata(epath.Path(source))
+        tree = handler.metadata(epath.Path(os.path.abspath(source)))  # orbax wants absolute
         tree = getattr(tree, "tree", tree)
         found = {_leaf_name(p): (tuple(m.shape), np.dtype(m.dtype))
                  for p, m in jax.tree_util.tree_flatten_with_path(tree)[0]}

@@ -27,8 +27,10 @@ CPU_TRAIN_STEPS steps on a generated dataset of CPU_DATASET_STEPS steps, 15 eval
 episodes per seed. One cell = 3 seeds (--seeds 0,1,2). The numbers are paper_recipes' CPU_*
 constants; the baselines' budget=cpu (experiments/baselines.py) reads the same ones, so a baseline
 of a CPU table trains as many steps on the same generated file. On the 2-core CPU:
-  measured: the umaze stack alone trains at 8.2 steps/s (the quickstart's run on the idle
-    machine, results/quickstart_cpu.json: 3,500 steps in 426 s; 32 episodes in 44 s);
+  measured: the umaze stack alone trains at 8.2 steps/s (the quickstart with a transformer action
+    module on the idle machine, results/quickstart_transformer_action_cpu.json: 3,500 steps in
+    426 s; 32 episodes in 44 s; the same machine trained the MLP-action quickstart at 4-5 steps/s
+    on a slower day, results/quickstart_cpu.json);
   extrapolated by FLOPs from that run (python -m benchmarks.budget_costs,
     results/bench/budgets_cpu.json; no gain assumed from training the seeds in one program):
                horizon  train steps  steps/s (one seed)  train + evaluate one cell

@@ -190,6 +190,16 @@ def test_checkpoint_round_trip_is_exact(tmp_path, key):
     assert restored_stack.normalizers.reward_scale == stack.normalizers.reward_scale
 
 
+def test_checkpoint_loads_from_a_relative_path(tmp_path, key, monkeypatch):
+    # `python -m dstacks_jax.baselines.compare workdirs/quickstart` passes a relative path on.
+    stack, _, cfg = _setup(("diffusion", "transformer", "transformer"))
+    state = init_train_state(stack, cfg, key)
+    checkpoints.save_checkpoint(str(tmp_path / "run"), state, stack, cfg)
+    monkeypatch.chdir(tmp_path)
+    _, restored, _, _ = checkpoints.load_checkpoint("run")
+    _assert_trees_equal(restored, state)
+
+
 @pytest.mark.parametrize("old_format, reason", [(1, "step_embedding")])
 def test_checkpoint_of_an_older_format_is_refused(tmp_path, key, monkeypatch, old_format, reason):
     stack, dataset, cfg = _setup(FAST)

@@ -118,9 +118,25 @@ def quickstart(root: str) -> str:
     if command:
         notes.append(f"command: `{command}`")
     wall = data.get("total_wall_time_s", (data.get("official_run") or {}).get("total_wall_time_s"))
+    if data.get("seed_command") and data.get("compare_command"):
+        notes.append(f"training seed S: `{data['seed_command']}`, then "
+                     f"`{data['compare_command']}` (BC for the stack's training wall time)")
+    summary = data.get("summary")
+    if isinstance(summary, dict) and "stack_over_bc" in summary:
+        every = "on every seed" if summary.get("stack_beats_bc_on_every_seed") else \
+            "not on every seed"
+        notes.append(f"the stack's mean is {summary['stack_over_bc']:.2f}x BC's; it beats BC "
+                     f"{every}")
     if isinstance(wall, (int, float)):
+        timed = data.get("timed_runs") or []
         notes.append(f"wall time of one run from an empty data directory: "
-                     f"{int(wall) // 60} min {int(wall) % 60} s")
+                     f"{int(wall) // 60} min {int(wall) % 60} s"
+                     + (f" (median of {len(timed)} runs, each from a fresh clone)"
+                        if len(timed) > 1 else ""))
+    rates = [r["train_steps_per_second_median"] for r in data.get("seeds", [])
+             if isinstance(r, dict) and r.get("train_steps_per_second_median")]
+    if rates:
+        notes.append(f"training ran at {min(rates):.1f}-{max(rates):.1f} steps/s")
     machine = data.get("machine")
     if isinstance(machine, dict):
         machine = ", ".join(f"{k} {v}" for k, v in machine.items())
