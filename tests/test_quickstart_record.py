@@ -32,6 +32,7 @@ def _run_dir(root, seed, stack_scores, bc_scores):
     score = lambda s: {"score_mean": sum(s) / len(s), "score_stderr": 0.5, "scores": s}
     (d / "baselines.json").write_text(json.dumps({
         "stack": {"scores": stack_scores}, "stack_train_wall_time_s": 400.0,
+        "num_episodes": len(stack_scores), "eval_seed": 1000,
         "bc": {**score(bc_scores), "train_steps": 9000, "train_wall_time_s": 400.0,
                "config": {"hidden_sizes": [256, 256]}},
         "random": score([0.0, 1.0])}))
@@ -44,7 +45,7 @@ def _run_dir(root, seed, stack_scores, bc_scores):
 def test_record_has_seed_rows_summary_and_median_wall_time(tmp_path):
     dirs = [_run_dir(tmp_path, 0, [100.0, 120.0], [50.0, 60.0]),
             _run_dir(tmp_path, 1, [40.0, 40.0], [50.0, 50.0])]
-    record = quickstart_record.build_record(dirs, {dirs[0]: 500.0, dirs[1]: 580.0})
+    record = quickstart_record.build_record(dirs, [500.0, 580.0])
     assert record["total_wall_time_s"] == 540.0
     first = record["seeds"][0]
     assert first["seed"] == 0 and first["stack"]["score_mean"] == 110.0
@@ -60,7 +61,7 @@ def test_record_has_seed_rows_summary_and_median_wall_time(tmp_path):
     table = readme_tables.quickstart(str(tmp_path))
     assert "| 0 | 110.0 +- 1.0 | 55.0 +- 0.5 |" in table
     assert "9 min 0 s (median of 2 runs" in table and "1.43x BC" in table
-    assert "not on every seed" in table and "training ran at 4.5-4.5 steps/s" in table
+    assert "beats BC on 1 of 2 seeds" in table and "training ran at 4.5-4.5 steps/s" in table
 
 
 def test_bad_run_directories_are_named(tmp_path):
@@ -69,7 +70,7 @@ def test_bad_run_directories_are_named(tmp_path):
     assert quickstart_record.main([good, "--out", str(tmp_path / "out.json")]) == 2
     other = _run_dir(tmp_path, 1, [100.0], [50.0])
     evaluation = json.loads(open(os.path.join(other, "eval.json")).read())
-    evaluation["scores"] = [90.0]
+    evaluation["eval_seed"] = 2000
     open(os.path.join(other, "eval.json"), "w").write(json.dumps(evaluation))
-    with pytest.raises(quickstart_record.RecordError, match="another evaluation"):
-        quickstart_record.build_record([other], {})
+    with pytest.raises(quickstart_record.RecordError, match="eval_seed 1000, eval.json 2000"):
+        quickstart_record.build_record([other], [])

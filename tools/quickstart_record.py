@@ -1,14 +1,14 @@
 """Writes results/quickstart_cpu.json, the quickstart's committed record, from finished runs.
 
-    python tools/quickstart_record.py RUN_DIR... --timed RUN_DIR=SECONDS ... \
+    python tools/quickstart_record.py RUN_DIR... --timed SECONDS --timed SECONDS ... \
         [--out results/quickstart_cpu.json]
 
 Each RUN_DIR is the work directory of one training seed of
 `dstacks run --config experiments/quickstart.py --config.seed=S`, after
 `python -m dstacks_jax.baselines.compare RUN_DIR` (behaviour cloning and random on the same data,
-for the stack's training wall time, on the same evaluation seeds). `--timed` gives the wall time
-of the README's command (`time dstacks run --config experiments/quickstart.py` in a fresh clone
-with an empty data directory) of a run directory; the record's `total_wall_time_s` is their
+for the stack's training wall time, on the same evaluation seeds). Each `--timed` is the wall
+time of one run of the README's command (`time dstacks run --config experiments/quickstart.py`
+in a fresh clone with an empty data directory); the record's `total_wall_time_s` is their
 median. The README's quickstart table is generated from the record (tools/readme_tables.py).
 """
 
@@ -54,13 +54,18 @@ def seed_row(run_dir: str) -> dict:
     evaluation = _read(os.path.join(run_dir, "eval.json"))
     baselines = _read(os.path.join(run_dir, "baselines.json"))
     metrics = _read(os.path.join(run_dir, "metrics.jsonl"))
-    if baselines["stack"]["scores"] != evaluation["scores"]:
-        raise RecordError(f"{run_dir}: baselines.json compares another evaluation than eval.json")
+    # BC and random must have been evaluated on the stack's evaluation seeds. (The stack may
+    # have been evaluated again since, with other planner settings: training does not read them.)
+    for key in ("num_episodes", "eval_seed"):
+        if baselines.get(key) != evaluation.get(key):
+            raise RecordError(f"{run_dir}: baselines.json has {key} {baselines.get(key)!r}, "
+                              f"eval.json {evaluation.get(key)!r}")
     # The first logging interval includes the train step's compilation.
     rates = [m["steps_per_second"] for m in metrics if "steps_per_second" in m][1:]
     return {
         "seed": config["seed"], "train_steps": config["train"]["steps"],
-        "stack": {**_score(evaluation), "goal_reaching": evaluation.get("goal_reaching")},
+        "stack": {**_score(evaluation), "goal_reaching": evaluation.get("goal_reaching"),
+                  "planner": evaluation.get("planner")},
         "bc": {**_score(baselines["bc"]), "train_steps": baselines["bc"]["train_steps"],
                "train_wall_time_s": baselines["bc"]["train_wall_time_s"],
                "config": baselines["bc"]["config"]},
@@ -73,31 +78,30 @@ def seed_row(run_dir: str) -> dict:
     }
 
 
-def build_record(run_dirs: Sequence[str], timed: dict[str, float]) -> dict:
+def build_record(run_dirs: Sequence[str], timed: Sequence[float],
+                 notes: Sequence[str] = ()) -> dict:
     rows = [seed_row(d) for d in run_dirs]
     versions = [r.pop("versions") for r in rows]
     if any(v != versions[0] for v in versions):
         raise RecordError("the runs were made with different library versions")
     stack = [r["stack"]["score_mean"] for r in rows]
     bc = [r["bc"]["score_mean"] for r in rows]
-    timed_runs = [{"run": os.path.basename(os.path.normpath(d)), "wall_time_s": s}
-                  for d, s in timed.items()]
     return {
         "what": "the README's quickstart (experiments/quickstart.py) per training seed, each "
                 "against behaviour cloning and a random policy on the same data, the stack's "
                 "training wall time and the same evaluation seeds",
         "command": COMMAND, "seed_command": SEED_COMMAND, "compare_command": COMPARE_COMMAND,
-        "total_wall_time_s": (statistics.median(t["wall_time_s"] for t in timed_runs)
-                              if timed_runs else None),
+        "total_wall_time_s": statistics.median(timed) if timed else None,
         "total_wall_time_note": "median of the timed runs: the README's command in a fresh clone "
                                 "with an empty data directory (dataset generation, compilation, "
                                 "training, evaluation)",
-        "timed_runs": timed_runs,
+        "timed_runs_wall_time_s": list(timed),
         "machine": {"platform": "cpu", "cpu_count": os.cpu_count(),
                     "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},
         "versions": versions[0],
         "seeds": rows,
+        "notes": list(notes),
         "summary": {"stack_mean": statistics.fmean(stack), "bc_mean": statistics.fmean(bc),
                     "stack_over_bc": statistics.fmean(stack) / statistics.fmean(bc),
                     "stack_beats_bc_on_every_seed": all(s > b for s, b in zip(stack, bc)),
@@ -109,18 +113,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dirs", nargs="+", help="one work directory per training seed")
-    parser.add_argument("--timed", action="append", default=[], metavar="RUN_DIR=SECONDS",
-                        help="wall time of the README's command that made RUN_DIR")
+    parser.add_argument("--timed", action="append", default=[], type=float, metavar="SECONDS",
+                        help="wall time of one run of the README's command (repeat per run)")
+    parser.add_argument("--note", action="append", default=[],
+                        help="a remark about how the runs were made (repeatable)")
     parser.add_argument("--out", default=os.path.join(ROOT, "results", "quickstart_cpu.json"))
     args = parser.parse_args(argv)
     try:
-        timed = {}
-        for item in args.timed:
-            directory, _, seconds = item.rpartition("=")
-            if not directory:
-                raise RecordError(f"--timed {item!r}: expected RUN_DIR=SECONDS")
-            timed[directory] = float(seconds)
-        record = build_record(args.run_dirs, timed)
+        record = build_record(args.run_dirs, args.timed, args.note)
     except (RecordError, KeyError, ValueError) as e:
         print(f"quickstart_record: error: {e}", file=sys.stderr)
         return 2

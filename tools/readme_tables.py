@@ -123,12 +123,11 @@ def quickstart(root: str) -> str:
                      f"`{data['compare_command']}` (BC for the stack's training wall time)")
     summary = data.get("summary")
     if isinstance(summary, dict) and "stack_over_bc" in summary:
-        every = "on every seed" if summary.get("stack_beats_bc_on_every_seed") else \
-            "not on every seed"
-        notes.append(f"the stack's mean is {summary['stack_over_bc']:.2f}x BC's; it beats BC "
-                     f"{every}")
+        wins = sum(r["stack"][0] > r["bc"][0] for r in rows)
+        notes.append(f"the stack's mean is {summary['stack_over_bc']:.2f}x BC's; it beats BC on "
+                     f"{wins} of {len(rows)} seeds")
     if isinstance(wall, (int, float)):
-        timed = data.get("timed_runs") or []
+        timed = data.get("timed_runs_wall_time_s") or []
         notes.append(f"wall time of one run from an empty data directory: "
                      f"{int(wall) // 60} min {int(wall) % 60} s"
                      + (f" (median of {len(timed)} runs, each from a fresh clone)"
