@@ -20,9 +20,12 @@ action modules over 50 past + 20 planned steps. The dataset (D4RL's scripted con
 reward) is generated on first use into $DSTACKS_DATA (default ~/.dstacks/data); a D4RL file works
 too: --config.data.path=/data/maze2d-umaze-sparse-v1.hdf5.
 
-budget=cpu: the quickstart's stack (experiments/quickstart.py: U-Net 32 x (1, 2, 4), K = 20 with
-x0-prediction, warm start from 4 levels, goal hold; transformers of width 64 over 4 past + 4
-planned steps; Adam 1e-3, EMA 0.99 every step), the plan shortened to CPU_HORIZON, trained
+budget=cpu: the quickstart's model with the paper's Maze2D modules (experiments/quickstart.py:
+U-Net 32 x (1, 2, 4), K = 20 with x0-prediction, warm start from 4 levels, goal hold;
+transformer reward and action modules of width 64 over 4 past + 4 planned steps, progressive
+rate 0.1; Adam 1e-3, EMA 0.99 every step; the quickstart itself now plans with an MLP action
+module and rate 0.5: --config.stack.action.kind=mlp --config.stack.progressive_goal_rate=0.5),
+the plan shortened to CPU_HORIZON, trained
 CPU_TRAIN_STEPS steps on a generated dataset of CPU_DATASET_STEPS steps, 15 evaluation
 episodes per seed. One cell = 3 seeds (--seeds 0,1,2). The numbers are paper_recipes' CPU_*
 constants; the baselines' budget=cpu (experiments/baselines.py) reads the same ones, so a baseline
@@ -75,7 +78,8 @@ def cpu_config(maze: str, multi_goal: bool = False, **env_options) -> ml_collect
 
 
 def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, steps: int) -> None:
-    """The quickstart's stack and optimiser (experiments/quickstart.py) on `config`, in place."""
+    """The quickstart's U-Net, transformers and optimiser (experiments/quickstart.py) on
+    `config`, in place, with transformer reward and action modules (the paper's)."""
     unet = paper_recipes.CPU_UNET
     levels = paper_recipes.CPU_DIFFUSION_STEPS
     transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=128,
