@@ -156,13 +156,12 @@ MLP_ACTION = f"{MLP_KIND} --config.stack.progressive_goal_rate=0.5"
 
 def _evaluate_variant(key: str, overrides: str) -> str:
     """The command of a column that evaluates stack_mlp's checkpoints with other planner
-    settings: copies each seed's run directory, then one `dstacks evaluate` of the seeds."""
-    return ("for s in 0 1 2; do mkdir -p {root}/{dataset}/" + key + "/seed_$s && cp -r "
-            "{root}/{dataset}/stack_mlp/seed_$s/checkpoints {root}/{dataset}/stack_mlp/seed_$s/"
-            "config.json {root}/{dataset}/stack_mlp/seed_$s/metrics.jsonl {root}/{dataset}/"
-            + key + "/seed_$s/; done; dstacks evaluate --config experiments/maze2d.py:{arg},"
-            f"budget=cpu --seeds 0,1,2 {MLP_KIND} {overrides} "
-            "--workdir {root}/{dataset}/" + key)
+    settings: per seed, a copy of the run directory, then `dstacks evaluate` of the copy."""
+    source, target = "{root}/{dataset}/stack_mlp/seed_$s", "{root}/{dataset}/" + key + "/seed_$s"
+    return (f"for s in 0 1 2; do mkdir -p {target} && cp -r {source}/checkpoints "
+            f"{source}/config.json {source}/metrics.jsonl {target}/ && dstacks evaluate "
+            "--config experiments/maze2d.py:{arg},budget=cpu --config.seed=$s "
+            f"{MLP_KIND} {overrides} --workdir {target}; done")
 
 
 MAZE2D_COLUMNS = (
