@@ -21,9 +21,9 @@ goes on (rate 0.5, not 0.1: at 0.1 the goal fills the 128-step plan only after 1
 0.5 raised the 3 seeds' mean from 104.8 to 127.3, and every episode arrived and stayed).
 Goal hold (ours, stack.goal_hold_radius): once the ball is within 0.5 of the goal (the sparse
 reward's radius), every future plan position is inpainted to the goal at rest (velocities 0,
-stack.goal_rest_dims).
-The data never rests at a goal (D4RL's controller picks a new one on arrival), so a plan from the
-goal to the goal is otherwise a detour. The paper's horizon is 180; 128 fits the budget.
+stack.goal_rest_dims). The data never rests at a goal (D4RL's controller picks a new one on
+arrival), so a plan from the goal to the goal is otherwise a detour. The paper's horizon is 180;
+128 fits the budget.
 
 Train speed on the 2-core CPU: the observation module's step is about 93% of the fused step
 (8.2 GFLOP per step at batch 32; about 180-250 ms against 13 ms for the reward transformer and

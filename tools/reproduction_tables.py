@@ -182,10 +182,12 @@ MAZE2D_COLUMNS = (
            "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
            f"{MLP_ACTION} --workdir {{root}}/{{dataset}}/stack_mlp"),
     Column("stack_mlp_progressive_only", "DS, MLP action (progressive 0.5)",
-           _evaluate_variant("stack_mlp_progressive_only", "--config.stack.progressive_goal_rate=0.5 "
+           _evaluate_variant("stack_mlp_progressive_only",
+                             "--config.stack.progressive_goal_rate=0.5 "
                              "--config.stack.goal_hold_radius=0.0")),
     Column("stack_mlp_no_goal_schedule", "DS, MLP action (no progressive, no hold)",
-           _evaluate_variant("stack_mlp_no_goal_schedule", "--config.stack.progressive_goal_rate=0.0 "
+           _evaluate_variant("stack_mlp_no_goal_schedule",
+                             "--config.stack.progressive_goal_rate=0.0 "
                              "--config.stack.goal_hold_radius=0.0")),
     Column("dd", "DD", "for s in 0 1 2; do dstacks run --config experiments/baselines.py:dd,"
            "{dataset},budget=cpu --config.seed=$s --workdir {root}/{dataset}/dd/seed_$s; done"),

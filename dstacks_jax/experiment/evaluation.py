@@ -124,8 +124,8 @@ def planner_settings(stack: DecisionStack) -> dict:
 
     config = to_dict(stack.config)
     settings = {key: config[key] for key in ("goal_inpaint",) + PLANNER_STACK_FIELDS}
-    diffusion = config["observation"].get("diffusion")
-    if config["observation"]["kind"] == "diffusion" and diffusion is not None:
+    if config["observation"]["kind"] == "diffusion":
+        diffusion = config["observation"]["diffusion"]
         settings["observation"] = {"diffusion": {key: diffusion[key]
                                                  for key in PLANNER_DIFFUSION_FIELDS}}
     return settings

@@ -125,11 +125,12 @@ def evaluate_stack_seeds(stack: DecisionStack, params: dict, experiment: Experim
     wall = time.perf_counter() - start
     if len(results) != len(seeds):
         raise ValueError(f"params hold {len(results)} seeds, expected {len(seeds)}")
+    planner = planner_settings(stack)  # the seeds share one planner
     reports = []
     for index, (seed, result) in enumerate(zip(seeds, results)):
         seed_experiment = dataclasses.replace(experiment, seed=seed)
         report = evaluation_report(seed_experiment, result, step, wall, scored_as=env.name,
-                                   planner=planner_settings(stack))
+                                   planner=planner)
         report["seeds_in_rollout"] = len(seeds)
         if workdirs is not None:
             write_evaluation(workdirs[index], seed_experiment, result, report)
