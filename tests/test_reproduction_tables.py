@@ -93,6 +93,12 @@ def test_collect_copies_small_files_only(tmp_path):
         "config.json", "eval.json", "metrics.jsonl"]
     cell = json.loads((runs / "maze2d" / "maze2d-umaze" / "bc" / "cell.json").read_text())
     assert "experiments/baselines.py:bc,maze2d-umaze,budget=cpu" in cell["command"]
+    # Collecting again leaves an unchanged cell alone; a changed run is copied again.
+    assert rt.collect(str(work), str(runs)) == []
+    (seed_dir / "metrics.jsonl").write_text("{}\n{}\n")
+    assert rt.collect(str(work), str(runs)) == [str(runs / "maze2d" / "maze2d-umaze" / "bc")]
+    assert (runs / "maze2d" / "maze2d-umaze" / "bc" / "seed_0" / "metrics.jsonl").read_text() \
+        == "{}\n{}\n"
 
 
 def test_committed_tables_are_up_to_date():

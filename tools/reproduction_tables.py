@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import filecmp
 import json
 import os
 import shutil
@@ -230,7 +231,9 @@ TABLES = (
                  beats_everywhere("stack_mlp", "bc", _MAZE_NAMES)),
            Claim("progressive conditioning removes the Maze2D detour (MLP action module)",
                  removes_detour("stack_mlp_progressive_only", "stack_mlp_no_goal_schedule",
-                                _MAZE_NAMES))),
+                                _MAZE_NAMES)),
+           Claim("goal hold (ours) removes the Maze2D detour (MLP action module)",
+                 removes_detour("stack_mlp", "stack_mlp_no_goal_schedule", _MAZE_NAMES))),
           arg=lambda dataset: dataset.split("-", 1)[1],
           notes=("BC here has the table's 1,500 optimiser steps; its recipe runs 1M, and at the "
                  "stack's wall time (hundreds of thousands of steps) it scores far higher "
@@ -278,6 +281,8 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
                 if not seeds:
                     continue
                 target = os.path.join(runs_dir, table.name, dataset, column.key)
+                if _already_collected(source, target, seeds):
+                    continue  # keeps the cell's collection record (and the diff) unchanged
                 if os.path.isdir(target):
                     shutil.rmtree(target)
                 for seed in seeds:
@@ -295,6 +300,22 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
                                "host_cpu_count": os.cpu_count()}, f, indent=2)
                 copied.append(target)
     return copied
+
+
+def _already_collected(source: str, target: str, seeds: Sequence[str]) -> bool:
+    """Whether target holds exactly these seeds with byte-identical run files."""
+    if not os.path.isdir(target):
+        return False
+    if sorted(d for d in os.listdir(target) if d.startswith("seed_")) != list(seeds):
+        return False
+    for seed in seeds:
+        for name in RUN_FILES:
+            here, there = os.path.join(source, seed, name), os.path.join(target, seed, name)
+            if os.path.exists(here) != os.path.exists(there):
+                return False
+            if os.path.exists(here) and not filecmp.cmp(here, there, shallow=False):
+                return False
+    return True
 
 
 def full_cells(cells: dict) -> dict:
