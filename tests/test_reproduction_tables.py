@@ -121,3 +121,32 @@ def test_leaving_the_goal_fails_the_detour_claim_without_a_comparison_cell(tmp_p
     table = rt.TABLES[0]
     _, record = rt.render(table, rt.table_cells(table, runs))
     assert _claims(record)["progressive conditioning removes the Maze2D detour"] == "did not hold"
+
+
+def _cell(score: float) -> dict:
+    return {"score_mean": score, "score_stderr": 1.0, "num_seeds": 3}
+
+
+def test_baseline_checks_compare_with_the_behaviour_policy_and_bc():
+    names = {"bc": "BC", "iql": "IQL"}
+    near = rt.near_behaviour("bc", names, behaviour=lambda d: 24.9)
+    assert near({("hopper-medium", "bc"): _cell(30.0)})[0] == "held"
+    assert near({("hopper-medium", "bc"): _cell(40.0)})[0] == "did not hold"
+    assert rt.near_behaviour("bc", names, behaviour=lambda d: None)(
+        {("hopper-medium", "bc"): _cell(30.0)})[0] == "not run"
+    at_least = rt.at_least_on("iql", "bc", "-medium-replay", names)
+    replay = {("hopper-medium-replay", "bc"): _cell(10.0)}
+    assert at_least({**replay, ("hopper-medium-replay", "iql"): _cell(10.0)})[0] == "held"
+    assert at_least({**replay, ("hopper-medium-replay", "iql"): _cell(9.0)})[0] \
+        == "did not hold"
+    # Only medium-replay datasets count.
+    assert at_least({("hopper-medium", "bc"): _cell(10.0),
+                     ("hopper-medium", "iql"): _cell(1.0)})[0] == "not run"
+
+
+def test_behaviour_score_reads_the_committed_dataset_summary():
+    score = rt.behaviour_score("hopper-medium")
+    if score is None:
+        pytest.skip("no committed hopper-medium summary")
+    assert 0.0 < score < 100.0
+    assert rt.behaviour_score("no-such-dataset") is None

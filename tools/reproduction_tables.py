@@ -69,6 +69,8 @@ class Table:
     claims: tuple[Claim, ...]
     arg: Callable[[str], str]  # dataset -> the experiment file's argument
     notes: tuple[str, ...] = ()  # printed under the claims
+    # Checks of the baselines themselves (not the paper's claims), printed in their own section.
+    checks: tuple[Claim, ...] = ()
 
 
 def _fmt(cell: dict | None) -> str:
@@ -148,6 +150,47 @@ def removes_detour(with_key: str, without_key: str,
         return ("held" if held else "did not hold"), "; ".join(
             f"{d}: left the goal after arriving in {x['left_fraction']:.0%} of arrived episodes "
             f"with it vs {y['left_fraction']:.0%} without" for d, x, y in pairs)
+    return check
+
+
+# BC "lands near the behaviour policy" when its score is within this many points of the mean
+# normalised score of the dataset's episodes (results/datasets/<dataset>.json).
+NEAR_BEHAVIOUR_POINTS = 10.0
+DATASET_SUMMARIES = os.path.join("results", "datasets")
+
+
+def behaviour_score(dataset: str) -> float | None:
+    """The mean normalised score of the dataset's episodes from its committed summary, or None."""
+    path = os.path.join(ROOT, DATASET_SUMMARIES, f"{dataset}.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)["episode_normalized_score"]["mean"]
+
+
+def near_behaviour(key: str, names: dict, behaviour: Callable[[str], float | None]
+                   = behaviour_score) -> Callable[[dict], tuple[str, str]]:
+    def check(cells):
+        found = [(d, cell, behaviour(d)) for (d, k), cell in sorted(cells.items()) if k == key]
+        found = [(d, cell, b) for d, cell, b in found if b is not None]
+        if not found:
+            return "not run", f"no dataset has {names[key]} and a dataset summary"
+        held = all(abs(cell["score_mean"] - b) <= NEAR_BEHAVIOUR_POINTS for _, cell, b in found)
+        return ("held" if held else "did not hold"), "; ".join(
+            f"{d}: {_fmt(cell)} vs the dataset's episodes' {b:.1f} (within "
+            f"{NEAR_BEHAVIOUR_POINTS:.0f} points counts as near)" for d, cell, b in found)
+    return check
+
+
+def at_least_on(a: str, b: str, suffix: str, names: dict) -> Callable[[dict], tuple[str, str]]:
+    """a's score is at least b's on every dataset whose name ends with suffix."""
+    def check(cells):
+        pairs = [(d, x, y) for d, x, y in _pairs(cells, a, b) if d.endswith(suffix)]
+        if not pairs:
+            return "not run", f"no {suffix} dataset has both {names[a]} and {names[b]}"
+        held = all(x["score_mean"] >= y["score_mean"] for _, x, y in pairs)
+        return ("held" if held else "did not hold"), "; ".join(
+            f"{d}: {_fmt(x)} vs {_fmt(y)}" for d, x, y in pairs)
     return check
 
 
@@ -253,7 +296,12 @@ TABLES = (
                  average_at_least("stack", "dd", _LOCO_NAMES)),
            Claim("reward modelling helps", average_at_least("stack", "stack_no_reward",
                                                             _LOCO_NAMES))),
-          arg=lambda dataset: dataset),
+          arg=lambda dataset: dataset,
+          checks=(Claim("BC lands near the behaviour policy", near_behaviour("bc", _LOCO_NAMES)),
+                  Claim("IQL at least matches BC on medium-replay",
+                        at_least_on("iql", "bc", "-medium-replay", _LOCO_NAMES)),
+                  Claim("CQL at least matches BC on medium-replay",
+                        at_least_on("cql", "bc", "-medium-replay", _LOCO_NAMES)))),
     Table("locomotion-pomdp", "Locomotion, POMDP: the last two velocity dims hidden (Table 3)",
           "as locomotion-mdp, with pomdp=true for every method", _LOCOMOTION_DATASETS,
           LOCOMOTION_COLUMNS,
@@ -346,6 +394,7 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
     datasets = [d for d in table.datasets if any((d, c.key) in cells for c in table.columns)]
     columns = [c for c in table.columns if any((d, c.key) in cells for d in table.datasets)]
     claims = [(claim.text, *claim.check(full_cells(cells))) for claim in table.claims]
+    checks = [(check.text, *check.check(full_cells(cells))) for check in table.checks]
     rows = list(cells.values())
     budgets = sorted({b for r in rows for b in r["budget"]})
     devices = sorted({d for r in rows for d in r["devices"]})
@@ -388,6 +437,9 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
             lines.append("")
     lines += ["## The paper's claims at this budget", ""]
     lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
+    if checks:
+        lines += ["", "## Checks of the baselines at this budget", ""]
+        lines += [f"- **{status}**: {text}. {why}." for text, status, why in checks]
     if table.notes:
         lines += ["", "## Notes", ""] + [f"- {note}" for note in table.notes]
     lines += ["", "## Commands", "",
@@ -402,7 +454,8 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
               .get(table.name, "") + ".", ""]
     record = {"table": table.name, "title": table.title, "budget": table.budget,
               "cells": [dict(column=k, **v) for (_, k), v in sorted(cells.items())],
-              "claims": [{"claim": t, "status": s, "evidence": w} for t, s, w in claims]}
+              "claims": [{"claim": t, "status": s, "evidence": w} for t, s, w in claims],
+              "checks": [{"check": t, "status": s, "evidence": w} for t, s, w in checks]}
     return "\n".join(lines), record
 
 
