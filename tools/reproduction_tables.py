@@ -154,18 +154,24 @@ def removes_detour(with_key: str, without_key: str,
 
 
 # BC "lands near the behaviour policy" when its score is within this many points of the mean
-# normalised score of the dataset's episodes (results/datasets/<dataset>.json).
+# normalised score of the dataset's episodes.
 NEAR_BEHAVIOUR_POINTS = 10.0
+# Summaries of the dataset files the table runs trained on (`python -m dstacks_jax.datagen.summary
+# FILE --out results/reproduction/datasets`): a regenerated locomotion file can differ from the
+# one results/datasets/ describes (docs/datasets.md), so the tables keep their own.
+TABLE_DATASET_SUMMARIES = os.path.join(OUT_DIR, "datasets")
 DATASET_SUMMARIES = os.path.join("results", "datasets")
 
 
 def behaviour_score(dataset: str) -> float | None:
-    """The mean normalised score of the dataset's episodes from its committed summary, or None."""
-    path = os.path.join(ROOT, DATASET_SUMMARIES, f"{dataset}.json")
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        return json.load(f)["episode_normalized_score"]["mean"]
+    """The mean normalised score of the dataset's episodes, from the summary of the file the
+    table runs used (else the committed dataset summary), or None."""
+    for folder in (TABLE_DATASET_SUMMARIES, DATASET_SUMMARIES):
+        path = os.path.join(ROOT, folder, f"{dataset}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)["episode_normalized_score"]["mean"]
+    return None
 
 
 def near_behaviour(key: str, names: dict, behaviour: Callable[[str], float | None]

@@ -41,7 +41,8 @@ class LocomotionGenConfig:
       num_envs: parallel continuous streams (vmapped); stream i depends only on (seed, kind, i).
       chunk_steps: steps per env per compiled `lax.scan` call (progress is reported per chunk).
       physics: "cpu" (MuJoCo C in float64, the policy on the CPU device: the same numbers on
-        any machine with the same library versions) or "mjx" (accelerators).
+        one machine with the same library versions; another CPU may differ, docs/datasets.md)
+        or "mjx" (accelerators).
       policy_dir: directory with behaviour.json and the .msgpack files; "" = results/behaviour/
         <env_name>/ of this checkout.
       deterministic: False (D4RL: actions sampled from the SAC policy's tanh-Gaussian) or True

@@ -9,7 +9,7 @@
 
 Output: config.output, or when empty $DSTACKS_DATA/halfcheetah-<kind>.hdf5 (with -<N>steps when
 num_steps is set), where `load_dataset("halfcheetah-<kind>")` finds it. physics="cpu" (MuJoCo
-C, the same numbers on any machine) is the default. The policies come from
+C, repeatable on one machine; docs/datasets.md) is the default. The policies come from
 `python -m dstacks_jax.datagen.behaviour --env halfcheetah --out results/behaviour/halfcheetah`
 (the committed ones: one H200 GPU, 400 s, 1.51M env steps).
 """

@@ -9,7 +9,7 @@
 
 Output: config.output, or when empty $DSTACKS_DATA/hopper-<kind>.hdf5 (with -<N>steps when
 num_steps is set), where `load_dataset("hopper-<kind>")` finds it. physics="cpu" (MuJoCo
-C, the same numbers on any machine) is the default. The policies come from
+C, repeatable on one machine; docs/datasets.md) is the default. The policies come from
 `python -m dstacks_jax.datagen.behaviour --env hopper --out results/behaviour/hopper`
 (the committed ones: one H200 GPU, 400 s, 0.87M env steps).
 """

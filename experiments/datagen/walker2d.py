@@ -9,7 +9,7 @@
 
 Output: config.output, or when empty $DSTACKS_DATA/walker2d-<kind>.hdf5 (with -<N>steps when
 num_steps is set), where `load_dataset("walker2d-<kind>")` finds it. physics="cpu" (MuJoCo
-C, the same numbers on any machine) is the default. The policies come from
+C, repeatable on one machine; docs/datasets.md) is the default. The policies come from
 `python -m dstacks_jax.datagen.behaviour --env walker2d --out results/behaviour/walker2d`
 (the committed ones: 2-core CPU, 30 min, 1.43M env steps).
 """
