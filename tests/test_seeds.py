@@ -205,6 +205,10 @@ def test_a_seed_group_trains_and_evaluates_like_separate_runs(tmp_path):
         assert reports[index]["score_mean"] == pytest.approx(written["score_mean"])
         for name in ("metrics.jsonl", "learning_curves.png", "scores.png", "rollouts.png"):
             assert os.path.exists(os.path.join(dirs[index], name)), name
+        # Each seed and the run alone record the same data file.
+        group_data = json.loads(open(os.path.join(dirs[index], "data.json")).read())
+        assert group_data == json.loads(open(os.path.join(alone_dir, "data.json")).read())
+        assert len(group_data["sha256"]) == 64
 
 
 def test_seeds_flag_errors_exit_with_code_2(tmp_path):

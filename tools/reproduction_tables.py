@@ -37,7 +37,7 @@ from dstacks_jax import report  # noqa: E402
 
 OUT_DIR = os.path.join("results", "reproduction")
 RUNS_DIR = os.path.join(OUT_DIR, "runs")
-RUN_FILES = ("config.json", "eval.json", "metrics.jsonl")
+RUN_FILES = ("config.json", "data.json", "eval.json", "metrics.jsonl")
 CELL_FILE = "cell.json"
 # A Maze2D plan "removes the detour" when at most this fraction of the episodes that reached the
 # goal left its radius again afterwards.

@@ -108,14 +108,19 @@ def goal_kind_for(env_name: str) -> str:
 
 
 def build_method_data(experiment: BaselineExperiment,
-                      progress: Callable[[int, int], None] | None = None) -> MethodData:
-    """The stack's data pipeline: load, adapt to the eval env, split, fit the normalisers."""
-    from dstacks_jax.experiment.datasets import adapt_dataset_to_env, load_experiment_episodes
+                      progress: Callable[[int, int], None] | None = None,
+                      workdir: str | None = None) -> MethodData:
+    """The stack's data pipeline: load, adapt to the eval env, split, fit the normalisers.
+    workdir: where to record (or check) which data file the run uses (data.json)."""
+    from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, load_experiment_episodes,
+                                                 write_data_record)
     from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
 
     stack_view = experiment.as_experiment()
-    episodes = adapt_dataset_to_env(load_experiment_episodes(experiment.data, progress),
-                                    stack_view)
+    loaded = load_experiment_episodes(experiment.data, progress)
+    if workdir is not None:
+        write_data_record(workdir, loaded)
+    episodes = adapt_dataset_to_env(loaded, stack_view)
     data = experiment.data
     train, validation = split_by_episode(episodes, data.val_fraction, data.split_seed)
     env_name = env_name_for(stack_view)
@@ -369,7 +374,7 @@ def prepare_baseline(config: Any, workdir: str,
     """Parses the config, builds the data and the method, writes / checks config.json."""
     experiment, spec, method_cfg = parse_baseline(config)
     resolved = resolved_config(experiment, method_cfg)
-    data = build_method_data(experiment, progress)
+    data = build_method_data(experiment, progress, workdir)
     method = spec.make_method(method_cfg, data)
     write_resolved_config(workdir, resolved)
     return BaselineRun(experiment, spec, method_cfg, data, method, resolved)

@@ -75,6 +75,7 @@ class Episodes:
       episode_starts: [E] int64, first row of each episode (running sum of the lengths).
       episode_lengths: [E] int64, each >= 1.
       metadata: free-form, JSON-friendly dict (env name, generator, ...).
+      source: where the episodes came from (the file or folder read; "<memory>" otherwise).
 
     Build through `Episodes.from_flat` or `Episodes.from_episodes`, which validate.
     """
@@ -88,6 +89,7 @@ class Episodes:
     episode_starts: np.ndarray
     episode_lengths: np.ndarray
     metadata: dict = dataclasses.field(default_factory=dict)
+    source: str = "<memory>"
 
     # ----------------------------------------------------------------------------- construction
     @classmethod
@@ -105,7 +107,7 @@ class Episodes:
                                    source)
         starts, lengths = _episode_bounds(arrays["terminals"], arrays["timeouts"])
         return cls(**arrays, episode_starts=starts, episode_lengths=lengths,
-                   metadata=dict(metadata or {}))
+                   metadata=dict(metadata or {}), source=source)
 
     @classmethod
     def from_episodes(cls, episodes: Sequence[Mapping[str, Any]], metadata: Mapping | None = None,
@@ -145,7 +147,7 @@ class Episodes:
         lengths_arr = np.asarray(lengths, np.int64)
         starts = np.concatenate([[0], np.cumsum(lengths_arr)[:-1]]).astype(np.int64)
         return cls(**arrays, episode_starts=starts, episode_lengths=lengths_arr,
-                   metadata=dict(metadata or {}))
+                   metadata=dict(metadata or {}), source=source)
 
     # ------------------------------------------------------------------------------- properties
     @property

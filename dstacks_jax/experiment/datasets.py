@@ -7,6 +7,8 @@ and builds the windowed datasets the training loop samples from.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from typing import Callable
 
@@ -34,6 +36,45 @@ def load_experiment_episodes(data: DataConfig,
     return load_dataset(data.name, data_dir=data.data_dir or None,
                         num_steps=data.num_steps or None, generate=data.generate,
                         progress=progress)
+
+
+DATA_RECORD_FILE = "data.json"
+
+
+def data_record(episodes: Episodes) -> dict:
+    """What identifies the dataset a run trained on: its file (name, sha256, bytes) and size.
+
+    Two generations of a locomotion dataset on different machines can differ (docs/datasets.md),
+    so a run records the bytes it read, not only the dataset's name."""
+    record = {"source": os.path.basename(os.path.normpath(episodes.source)),
+              "steps": int(episodes.num_steps), "episodes": int(episodes.num_episodes)}
+    if os.path.isfile(episodes.source):
+        digest = hashlib.sha256()
+        with open(episodes.source, "rb") as f:
+            for block in iter(lambda: f.read(1 << 22), b""):
+                digest.update(block)
+        record.update(sha256=digest.hexdigest(), bytes=os.path.getsize(episodes.source))
+    return record
+
+
+def write_data_record(workdir: str, episodes: Episodes) -> dict:
+    """Writes <workdir>/data.json (data_record); a work dir that already holds one must have
+    trained on the same data: resuming or evaluating on another file would mix two datasets
+    (and, for methods that fit their normalisers at load time, score with the wrong ones)."""
+    record = data_record(episodes)
+    path = os.path.join(workdir, DATA_RECORD_FILE)
+    if os.path.exists(path):
+        with open(path) as f:
+            previous = json.load(f)
+        keys = ("sha256", "steps", "episodes")
+        if {k: previous.get(k) for k in keys} != {k: record.get(k) for k in keys}:
+            raise ConfigError(
+                f"{workdir} was trained on other data ({previous}); this run loaded {record}. "
+                f"Use the same dataset file, another --workdir, or --overwrite")
+    os.makedirs(workdir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(record, f, indent=2, sort_keys=True)
+    return record
 
 
 def prepare_datasets(experiment: ExperimentConfig, stack_config: StackConfig, episodes: Episodes

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from dstacks_jax.configs import ConfigError, ExperimentConfig
 from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, load_experiment_episodes,
-                                             prepare_datasets)
+                                             prepare_datasets, write_data_record)
 from dstacks_jax.experiment.spec import build_stack_config, parse_experiment
 from dstacks_jax.experiment.training import _write_resolved_config
 from dstacks_jax.loop import fit_seeds
@@ -75,11 +75,13 @@ def train_experiment_seeds(config: Any, workdir: str, seeds: Sequence[int],
     with Progress(0, "datagen", enabled=show_progress and progress is None) as datagen_bar:
         episodes = load_experiment_episodes(
             experiment.data, progress or (datagen_bar if show_progress else None))
+    workdirs = seed_workdirs(workdir, seeds)
+    for directory in workdirs:
+        write_data_record(directory, episodes)
     episodes = adapt_dataset_to_env(episodes, experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
     stack = DecisionStack(stack_config, train_data.normalizers)
-    workdirs = seed_workdirs(workdir, seeds)
     for seed, directory in zip(seeds, workdirs):
         _write_resolved_config(directory, dataclasses.replace(experiment, seed=seed),
                                stack_config)
