@@ -12,8 +12,13 @@ the current + 4 planned steps. The action module is an MLP inverse-dynamics mode
 [o_t, o_t+1, G] -> a_t (the paper's MLP option): with a planner this good at 1,500 steps, it
 follows the plan closer than the small action transformer does (the same trained observation
 modules scored 104.8 with an MLP action module against 80.5 with a transformer over 3 seeds,
-results/maze2d_umaze_action_module_cpu.json). Closed loop: every env step replans,
-warm-started from the previous plan re-noised to 4 of the 20 steps.
+results/maze2d_umaze_action_module_cpu.json). Closed loop: every env step draws a fresh plan
+with DDIM over 5 of the 20 noise levels (eta 0: only the initial noise is random). Replanning
+from the previous plan instead (re-noised to 4 of the 20 levels: 4 U-Net calls a step, not 5)
+left training seed 4's ball stopped in the corner just past the goal in 15 of 32 episodes; a plan
+carried from step to step can stay where it got stuck. On evaluation seed 2000 (settings chosen
+there; the record reports seed 1000), fresh DDIM-5 plans raised that seed from 80.1 to 134.0
+(fresh DDIM-10: 124.7; warm start from 8 or 10 levels: 89.2 / 85.9; temperature 0.1: 81.0).
 
 Goal conditioning. Progressive (the paper's appendix): at env step t the last 1 + floor(0.5 t)
 plan positions are inpainted to the goal, so the plan reaches the goal earlier as the episode
@@ -51,7 +56,7 @@ def get_config() -> ml_collections.ConfigDict:
     # x0-prediction trains usable plans in a few thousand steps (Diffuser's Maze2D choice).
     diffusion = dict(num_steps=20, schedule="cosine", predict_epsilon=False, clip_denoised=True,
                      cond_dropout=0.25, use_guidance=False, guidance_weight=1.0, temperature=0.5,
-                     sampler="ddpm", ddim_steps=10, warm_start_steps=4, step_tables=True,
+                     sampler="ddim", ddim_steps=5, warm_start_steps=0, step_tables=True,
                      loss_discount=1.0)
     # No dropout: with a few thousand steps it only slows learning (action val MSE 0.176 with
     # dropout 0.1 vs 0.093 without after 2,000 steps).
