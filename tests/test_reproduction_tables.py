@@ -129,10 +129,13 @@ def _cell(score: float) -> dict:
 
 def test_baseline_checks_compare_with_the_behaviour_policy_and_bc():
     names = {"bc": "BC", "iql": "IQL"}
-    near = rt.near_behaviour("bc", names, behaviour=lambda d: 24.9)
+    near = rt.near_behaviour("bc", "-medium", names, behaviour=lambda d: 24.9)
     assert near({("hopper-medium", "bc"): _cell(30.0)})[0] == "held"
     assert near({("hopper-medium", "bc"): _cell(40.0)})[0] == "did not hold"
-    assert rt.near_behaviour("bc", names, behaviour=lambda d: None)(
+    # A replay dataset (many policies) is not checked.
+    assert near({("hopper-medium", "bc"): _cell(30.0),
+                 ("hopper-medium-replay", "bc"): _cell(60.0)})[0] == "held"
+    assert rt.near_behaviour("bc", "-medium", names, behaviour=lambda d: None)(
         {("hopper-medium", "bc"): _cell(30.0)})[0] == "not run"
     at_least = rt.at_least_on("iql", "bc", "-medium-replay", names)
     replay = {("hopper-medium-replay", "bc"): _cell(10.0)}

@@ -174,10 +174,14 @@ def behaviour_score(dataset: str) -> float | None:
     return None
 
 
-def near_behaviour(key: str, names: dict, behaviour: Callable[[str], float | None]
-                   = behaviour_score) -> Callable[[dict], tuple[str, str]]:
+def near_behaviour(key: str, suffix: str, names: dict,
+                   behaviour: Callable[[str], float | None] = behaviour_score
+                   ) -> Callable[[dict], tuple[str, str]]:
+    """key's score lies within NEAR_BEHAVIOUR_POINTS of the dataset's episodes on every dataset
+    whose name ends with suffix (one behaviour policy made them: "-medium")."""
     def check(cells):
-        found = [(d, cell, behaviour(d)) for (d, k), cell in sorted(cells.items()) if k == key]
+        found = [(d, cell, behaviour(d)) for (d, k), cell in sorted(cells.items())
+                 if k == key and d.endswith(suffix)]
         found = [(d, cell, b) for d, cell, b in found if b is not None]
         if not found:
             return "not run", f"no dataset has {names[key]} and a dataset summary"
@@ -303,7 +307,11 @@ TABLES = (
            Claim("reward modelling helps", average_at_least("stack", "stack_no_reward",
                                                             _LOCO_NAMES))),
           arg=lambda dataset: dataset,
-          checks=(Claim("BC lands near the behaviour policy", near_behaviour("bc", _LOCO_NAMES)),
+          notes=("BC, IQL and CQL train for the table's optimiser steps; their papers' recipes "
+                 "run 1M. An episode's length is in its eval.json: a policy that stands still "
+                 "lasts all 1,000 steps and collects only hopper's alive bonus.",),
+          checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
+                        "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
                   Claim("IQL at least matches BC on medium-replay",
                         at_least_on("iql", "bc", "-medium-replay", _LOCO_NAMES)),
                   Claim("CQL at least matches BC on medium-replay",
