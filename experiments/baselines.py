@@ -30,7 +30,13 @@ Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>
       initialisation in 1,000 - 3,000 steps); their other choices stay their papers'. Bc, dt,
       iql and cql keep their papers' networks, which are smaller than the stack's CPU model
       (the same size class), for the same number of steps; DT's warmup keeps its paper share
-      of the run (10%). Details: dstacks_jax/baselines/recipes.py.
+      of the run (10%). Details: dstacks_jax/baselines/recipes.py. Measured training speed
+      on hopper-medium at budget=cpu on the 2-core CPU, sharing it with one other job
+      (results/reproduction/runs/locomotion-mdp/hopper-medium/*/seed_*/metrics.jsonl): BC
+      about 400-800 steps/s, IQL 70-80, CQL about 3 (its logsumexp evaluates both critics on
+      10 sampled actions x 3 sources per state), DT about 1.7 (64 windows of 60 tokens, width
+      128: about 14 GFLOP a step, more than its parameter count suggests), so a 3-seed CQL
+      cell takes about an hour and a DT cell about 1.5 hours there.
     smoke: tiny networks and a few hundred to a few thousand steps (recipes.SMOKE) on a
       100k-step Maze2D dataset: a pipeline check, not for scores.
 
