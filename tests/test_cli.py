@@ -25,7 +25,7 @@ TINY = [
     "--config.stack.context_history=3", "--config.stack.context_future=3",
     "--config.stack.observation.unet.dim=8", "--config.stack.observation.unet.dim_mults=(1,2)",
     "--config.stack.observation.diffusion.num_steps=3",
-    "--config.stack.observation.diffusion.warm_start_steps=2",
+    "--config.stack.observation.diffusion.ddim_steps=2",
     "--config.stack.reward.transformer.hidden=16", "--config.stack.action.transformer.hidden=16",
     "--config.eval.num_episodes=3", "--config.eval.max_steps=6",
 ]

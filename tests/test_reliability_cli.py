@@ -29,7 +29,7 @@ TINY = [
     "--config.stack.context_future=2", "--config.stack.observation.unet.dim=8",
     "--config.stack.observation.unet.dim_mults=(1,2)",
     "--config.stack.observation.diffusion.num_steps=3",
-    "--config.stack.observation.diffusion.warm_start_steps=2",
+    "--config.stack.observation.diffusion.ddim_steps=2",
     "--config.stack.reward.transformer.hidden=16", "--config.stack.action.kind=mlp",
     "--config.stack.action.mlp.hidden_sizes=(16,16)", "--config.eval.num_episodes=3",
     "--config.eval.max_steps=6", "--noprogress",

@@ -157,7 +157,7 @@ def _tiny_quickstart(data_dir):
                              steps_per_call=2))
     config.stack.update(dict(obs_horizon=24, context_history=3, context_future=3))
     config.stack.observation.unet.update(dict(dim=8, dim_mults=(1, 2)))
-    config.stack.observation.diffusion.update(dict(num_steps=3, warm_start_steps=2))
+    config.stack.observation.diffusion.update(dict(num_steps=3, ddim_steps=2))
     config.stack.reward.transformer.hidden = 16
     config.stack.action.transformer.hidden = 16
     config.eval.update(dict(num_episodes=3, max_steps=6))
