@@ -32,10 +32,11 @@ def test_record_holds_the_file_hash_and_size(tmp_path):
 
 def test_a_work_dir_refuses_another_file(tmp_path):
     workdir = str(tmp_path / "run")
-    write_data_record(workdir, load_episodes(_file(tmp_path, "a.hdf5", 0)))
-    write_data_record(workdir, load_episodes(str(tmp_path / "a.hdf5")))  # the same file again
+    write_data_record(workdir, data_record(load_episodes(_file(tmp_path, "a.hdf5", 0))))
+    # the same file again
+    write_data_record(workdir, data_record(load_episodes(str(tmp_path / "a.hdf5"))))
     with pytest.raises(ConfigError, match="trained on other data"):
-        write_data_record(workdir, load_episodes(_file(tmp_path, "b.hdf5", 1)))
+        write_data_record(workdir, data_record(load_episodes(_file(tmp_path, "b.hdf5", 1))))
     # The record of the first file survives the refusal.
     with open(tmp_path / "run" / DATA_RECORD_FILE) as f:
         assert json.load(f)["source"] == "a.hdf5"

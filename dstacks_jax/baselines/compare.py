@@ -109,7 +109,8 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
     from dstacks_jax.data.episodes import split_by_episode
     from dstacks_jax.envs import plots
     from dstacks_jax.experiment.datasets import (DATA_RECORD_FILE, adapt_dataset_to_env,
-                                                 load_experiment_episodes, write_data_record)
+                                                 data_record, load_experiment_episodes,
+                                                 write_data_record)
     from dstacks_jax.experiment.environment import make_experiment_env
     from dstacks_jax.experiment.spec import parse_experiment
 
@@ -130,7 +131,8 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
     # The same view of the data the stack trained on (POMDP occlusion, transformed actions).
     loaded = load_experiment_episodes(experiment.data)
     if os.path.exists(os.path.join(workdir, DATA_RECORD_FILE)):
-        write_data_record(workdir, loaded)  # BC must train on the file the stack trained on
+        # BC must train on the file the stack trained on.
+        write_data_record(workdir, data_record(loaded))
     episodes = adapt_dataset_to_env(loaded, experiment)
     train_episodes, _ = split_by_episode(episodes, experiment.data.val_fraction,
                                          experiment.data.split_seed)

@@ -112,14 +112,14 @@ def build_method_data(experiment: BaselineExperiment,
                       workdir: str | None = None) -> MethodData:
     """The stack's data pipeline: load, adapt to the eval env, split, fit the normalisers.
     workdir: where to record (or check) which data file the run uses (data.json)."""
-    from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, load_experiment_episodes,
-                                                 write_data_record)
+    from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, data_record,
+                                                 load_experiment_episodes, write_data_record)
     from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
 
     stack_view = experiment.as_experiment()
     loaded = load_experiment_episodes(experiment.data, progress)
     if workdir is not None:
-        write_data_record(workdir, loaded)
+        write_data_record(workdir, data_record(loaded))
     episodes = adapt_dataset_to_env(loaded, stack_view)
     data = experiment.data
     train, validation = split_by_episode(episodes, data.val_fraction, data.split_seed)

@@ -172,8 +172,12 @@ def load_info(policy_dir: str) -> dict:
 
 
 def file_sha256(path: str) -> str:
+    """The sha256 of a file's bytes, read in 4 MiB blocks (dataset files run to hundreds of MB)."""
+    digest = hashlib.sha256()
     with open(path, "rb") as fh:
-        return hashlib.sha256(fh.read()).hexdigest()
+        for block in iter(lambda: fh.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def stack_params(snapshots: list[PolicyParams]) -> PolicyParams:

@@ -7,7 +7,6 @@ and builds the windowed datasets the training loop samples from.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from typing import Callable
@@ -49,19 +48,18 @@ def data_record(episodes: Episodes) -> dict:
     record = {"source": os.path.basename(os.path.normpath(episodes.source)),
               "steps": int(episodes.num_steps), "episodes": int(episodes.num_episodes)}
     if os.path.isfile(episodes.source):
-        digest = hashlib.sha256()
-        with open(episodes.source, "rb") as f:
-            for block in iter(lambda: f.read(1 << 22), b""):
-                digest.update(block)
-        record.update(sha256=digest.hexdigest(), bytes=os.path.getsize(episodes.source))
+        from dstacks_jax.datagen.policy_files import file_sha256
+
+        record.update(sha256=file_sha256(episodes.source),
+                      bytes=os.path.getsize(episodes.source))
     return record
 
 
-def write_data_record(workdir: str, episodes: Episodes) -> dict:
-    """Writes <workdir>/data.json (data_record); a work dir that already holds one must have
-    trained on the same data: resuming or evaluating on another file would mix two datasets
-    (and, for methods that fit their normalisers at load time, score with the wrong ones)."""
-    record = data_record(episodes)
+def write_data_record(workdir: str, record: dict) -> None:
+    """Writes `record` (data_record) to <workdir>/data.json; a work dir that already holds one
+    must have trained on the same data: resuming or evaluating on another file would mix two
+    datasets (and, for methods that fit their normalisers at load time, score with the wrong
+    ones)."""
     path = os.path.join(workdir, DATA_RECORD_FILE)
     if os.path.exists(path):
         with open(path) as f:
@@ -74,7 +72,6 @@ def write_data_record(workdir: str, episodes: Episodes) -> dict:
     os.makedirs(workdir, exist_ok=True)
     with open(path, "w") as f:
         json.dump(record, f, indent=2, sort_keys=True)
-    return record
 
 
 def prepare_datasets(experiment: ExperimentConfig, stack_config: StackConfig, episodes: Episodes

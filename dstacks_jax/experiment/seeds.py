@@ -21,7 +21,8 @@ import jax.numpy as jnp
 
 from dstacks_jax.configs import ConfigError, ExperimentConfig
 from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, load_experiment_episodes,
-                                             prepare_datasets, write_data_record)
+                                             data_record, prepare_datasets,
+                                             write_data_record)
 from dstacks_jax.experiment.spec import build_stack_config, parse_experiment
 from dstacks_jax.experiment.training import _write_resolved_config
 from dstacks_jax.loop import fit_seeds
@@ -76,8 +77,9 @@ def train_experiment_seeds(config: Any, workdir: str, seeds: Sequence[int],
         episodes = load_experiment_episodes(
             experiment.data, progress or (datagen_bar if show_progress else None))
     workdirs = seed_workdirs(workdir, seeds)
+    record = data_record(episodes)  # the file is hashed once for the group
     for directory in workdirs:
-        write_data_record(directory, episodes)
+        write_data_record(directory, record)
     episodes = adapt_dataset_to_env(episodes, experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)

@@ -10,7 +10,8 @@ import jax
 
 from dstacks_jax.configs import ConfigError, ExperimentConfig, StackConfig, to_dict
 from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, load_experiment_episodes,
-                                             prepare_datasets, write_data_record)
+                                             data_record, prepare_datasets,
+                                             write_data_record)
 from dstacks_jax.experiment.spec import build_stack_config, parse_experiment
 from dstacks_jax.loop import fit
 from dstacks_jax.stack import DecisionStack
@@ -35,7 +36,7 @@ def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] |
     with Progress(0, "datagen", enabled=show_progress and progress is None) as datagen_bar:
         episodes = load_experiment_episodes(
             experiment.data, progress or (datagen_bar if show_progress else None))
-    write_data_record(workdir, episodes)
+    write_data_record(workdir, data_record(episodes))
     episodes = adapt_dataset_to_env(episodes, experiment)
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
