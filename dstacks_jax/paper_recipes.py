@@ -52,6 +52,16 @@ TARGET_RETURN = {
     ("halfcheetah", "medium"): 0.5, ("halfcheetah", "medium-replay"): 0.4,
     ("halfcheetah", "medium-expert"): 0.8,
 }
+# Where a run's target return comes from. "paper": TARGET_RETURN, chosen by the paper for
+# D4RL's files. "data" (ours, the default): the best scaled return-to-go an episode of the
+# training data starts with (data.best_start_return), resolved when the run evaluates and
+# recorded in eval.json. Our generated datasets are weaker than D4RL's: on hopper-medium the
+# best start return is 0.46 and every return-to-go lies below 0.79, so the paper's 0.85 asks the
+# planner for returns it never saw (at budget=cpu, one checkpoint scored 1.8 at 0.85 and 15.1
+# at 0.45; docs/reproduction.md). Decision Transformer's recipe (baselines/recipes.py) likewise
+# asks for the best episode return of its data, and Decision Diffuser's for the best start
+# return.
+TARGET_RETURN_CHOICES = ("data", "paper")
 # Classifier-free guidance weight and sampling temperature of the observation diffusion model.
 GUIDANCE_WEIGHT = {"mdp": 1.8, "pomdp": 2.2}
 TEMPERATURE = {"mdp": 0.1, "pomdp": 0.5}
@@ -312,11 +322,14 @@ def paper_train(budget: float = 1.0) -> ml_collections.ConfigDict:
         steps_per_call=per_call, parallelism="data"))
 
 
-def paper_eval(target_return: float = 0.0) -> ml_collections.ConfigDict:
-    """15 episodes at the env's episode length, EMA parameters, seeds apart from training's."""
+def paper_eval(target_return: float = 0.0, from_data: bool = False
+               ) -> ml_collections.ConfigDict:
+    """15 episodes at the env's episode length, EMA parameters, seeds apart from training's;
+    from_data: the target return is the data's best start return (TARGET_RETURN_CHOICES)."""
     return ml_collections.ConfigDict(dict(
-        num_episodes=EVAL_EPISODES, target_return=target_return, max_steps=0, backend="auto",
-        use_ema=True, seed=1000, save_trajectories=8))
+        num_episodes=EVAL_EPISODES, target_return=target_return,
+        target_return_from_data=from_data, max_steps=0, backend="auto", use_ema=True,
+        seed=1000, save_trajectories=8))
 
 
 def _data(name: str, *, returns_scale: float, reward_scale: float, num_steps: int = 0
@@ -355,16 +368,18 @@ def pomdp_preset(pomdp: bool | str) -> str:
 def locomotion_config(env: str, dataset: str, pomdp: bool | str = False, budget: float = 1.0, *,
                       observation: str = "diffusion", reward: str = "transformer",
                       action: str = "transformer", use_reward: bool = True,
-                      ordering: str = "sra") -> ml_collections.ConfigDict:
+                      ordering: str = "sra", target: str = "data") -> ml_collections.ConfigDict:
     """D4RL locomotion (hopper / walker2d / halfcheetah x medium / medium-replay / medium-expert),
     MDP or POMDP (`pomdp`: True for the main tables' occlusion, or a POMDP_PRESETS name).
 
     data.name is '<env>-<dataset>'; the registry reports how to get a missing file, and
     --config.data.path=FILE.hdf5 takes a D4RL file. A POMDP run sets env.pomdp; the experiment
-    path drops the same dims from a full-size dataset. ordering: as `paper_stack`.
+    path drops the same dims from a full-size dataset. ordering: as `paper_stack`. target: the
+    test-time target return, "data" (the default) or "paper" (TARGET_RETURN_CHOICES).
     """
     check_choice("env", env, LOCOMOTION_ENVS)
     check_choice("dataset", dataset, LOCOMOTION_DATASETS)
+    check_choice("target", target, TARGET_RETURN_CHOICES)
     occlusion = pomdp_preset(pomdp)
     return _experiment(
         data=_data(f"{env}-{dataset}", returns_scale=RETURNS_SCALE[env],
@@ -372,7 +387,8 @@ def locomotion_config(env: str, dataset: str, pomdp: bool | str = False, budget:
         stack=paper_stack(observation, reward, action, pomdp=bool(occlusion),
                           use_reward=use_reward, ordering=ordering),
         train=paper_train(budget), env=_env(env, pomdp=occlusion),
-        eval_=paper_eval(TARGET_RETURN[(env, dataset)]))
+        eval_=(paper_eval(from_data=True) if target == "data"
+               else paper_eval(TARGET_RETURN[(env, dataset)])))
 
 
 def split_dataset_name(name: str) -> tuple[str, str]:

@@ -55,7 +55,8 @@ class Planner(NamedTuple):
     act(params, state, observation, goal, key, previous_reward [] = 0, controls=None)
       -> (action [act_dim], PlannerState).
     controls: the config's PlanControls (None in init / act means the same).
-    target_return: the work dir's eval.target_return (scaled units) if it has one, else None.
+    target_return: the work dir's target return (scaled units: the one its evaluation used, else
+      its config's eval.target_return) if it has one, else None.
     """
 
     params: dict
@@ -102,13 +103,25 @@ def load_planner(workdir: str, *, step: int | None = None, use_ema: bool = True)
 
 
 def _target_return(workdir: str) -> float | None:
-    """eval.target_return of the work dir's resolved config (config.json), if any."""
+    """The target return the work dir was evaluated at (eval.json), else eval.target_return of
+    its config (config.json), else None. A config whose eval.target_return_from_data is set has
+    no target of its own (it is resolved from the data when the run evaluates), so without an
+    eval.json there is none."""
+    evaluation = os.path.join(workdir, "eval.json")
+    if os.path.isfile(evaluation):
+        with open(evaluation) as f:
+            value = json.load(f).get("target_return")
+        if value is not None:
+            return float(value)
     path = os.path.join(workdir, "config.json")
     if not os.path.isfile(path):
         return None
     with open(path) as f:
-        value = json.load(f).get("eval", {}).get("target_return")
-    return None if value is None else float(value)
+        eval_config = json.load(f).get("eval", {})
+    value = eval_config.get("target_return")
+    if value is None or eval_config.get("target_return_from_data", False):
+        return None
+    return float(value)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -134,6 +134,9 @@ def sweep_workdir(experiment, workdir: str, sweep: str, values: Sequence[float])
             f"env {env_name_for(experiment)} has observation/action sizes "
             f"({env.observation_size}, {env.action_size}) but the stack was trained on "
             f"({cfg.obs_dim}, {cfg.act_dim})")
+    if sweep == "guidance_weight":
+        from dstacks_jax.experiment.evaluation import with_resolved_target
+        experiment = with_resolved_target(experiment, stack)
     ecfg = experiment.eval
     target = ecfg.target_return if cfg.goal_kind == "return" else None
     return run_sweep(stack, stack_params(state, ecfg.use_ema), env, sweep, values,

@@ -10,7 +10,7 @@ ablation).
     dstacks run --config experiments/locomotion.py:halfcheetah-medium-replay,ordering=rsa
 
 Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number>]
-[,ordering=sra|rsa]'.
+[,ordering=sra|rsa][,target=data|paper]'.
   pomdp: true hides the last two velocity dims (hopper 11 -> 9 observation dims, walker2d and
     halfcheetah 17 -> 15), as the main POMDP table; a preset name (last2_velocity,
     first2_velocity, middle2_velocity, first2_position) picks another occlusion. The evaluation env
@@ -23,13 +23,18 @@ Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number
     (the appendix's ordering ablation, on halfcheetah-medium-replay) plans the rewards first
     from the real history and the target return, then the observations conditioned on them
     (stack.ordering). It combines with pomdp and budget.
+  target: data (the default) conditions on the best return an episode of the training data
+    starts with, resolved when the run evaluates (eval.json records it); paper on the paper's
+    constant per dataset, chosen for D4RL's files, which lies above every return our generated
+    datasets hold (hopper-medium: 0.85 against a best start return of 0.46). Both in
+    dstacks_jax/paper_recipes.py (TARGET_RETURN_CHOICES).
 
 Stack (paper): diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, guidance 1.8 / 2.2,
 temperature 0.1 / 0.5 for MDP / POMDP, horizon 100), transformer reward and action modules over
-50 past + 20 planned steps; target return per dataset (dstacks_jax/paper_recipes.py).
+50 past + 20 planned steps; the target return from the data (above).
 
-budget=cpu: the same conditioning (classifier-free guidance and temperature of the paper, return
-targets per dataset) at a CPU size: U-Net 32 x (1, 2, 4), K = 20 (epsilon prediction, as the
+budget=cpu: the same conditioning (classifier-free guidance and temperature of the paper, the
+target return as above) at a CPU size: U-Net 32 x (1, 2, 4), K = 20 (epsilon prediction, as the
 paper) replanning from the previous plan re-noised to 4 levels, plan of CPU_HORIZON steps,
 transformers of width 64 (2 + 2 layers, FFN 256) over CPU_CONTEXT past + planned steps, Adam 1e-3
 with EMA 0.99 every step from step 200, CPU_TRAIN_STEPS steps, 15 evaluation episodes of 1,000
@@ -62,14 +67,16 @@ CPU_MINUTES = 11
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
     args = paper_recipes.parse_arg(arg, ("dataset",),
-                                   {"pomdp": "false", "budget": "paper", "ordering": "sra"})
+                                   {"pomdp": "false", "budget": "paper", "ordering": "sra",
+                                    "target": "data"})
     env, dataset = paper_recipes.split_dataset_name(args["dataset"])
     pomdp = paper_recipes.parse_pomdp(args["pomdp"])
+    options = dict(ordering=args["ordering"], target=args["target"])
     if args["budget"] == "cpu":
-        return cpu_config(env, dataset, pomdp=pomdp, ordering=args["ordering"])
+        return cpu_config(env, dataset, pomdp=pomdp, **options)
     return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp,
                                            budget=paper_recipes.paper_budget(args["budget"]),
-                                           ordering=args["ordering"])
+                                           **options)
 
 
 def cpu_config(env: str, dataset: str, pomdp: bool | str = False,

@@ -122,7 +122,10 @@ def test_locomotion_paper_values():
     experiment, stack = parse_experiment(get_config("locomotion", "walker2d-medium-replay"))
     assert (experiment.data.name, experiment.env.name, experiment.env.pomdp) == (
         "walker2d-medium-replay", "walker2d", "")
-    assert experiment.data.returns_scale == 550.0 and experiment.eval.target_return == 0.65
+    assert experiment.data.returns_scale == 550.0
+    assert experiment.eval.target_return_from_data and experiment.eval.target_return == 0.0
+    paper, _ = parse_experiment(get_config("locomotion", "walker2d-medium-replay,target=paper"))
+    assert not paper.eval.target_return_from_data and paper.eval.target_return == 0.65
     assert experiment.train.steps == 2_000_000 and experiment.train.batch_size == 32
     assert experiment.train.observation.ema_decay == 0.995
     assert experiment.train.observation.ema_every == 10
@@ -159,7 +162,9 @@ def test_ordering_switch_changes_only_the_stack_ordering(budget):
     rsa.stack.ordering = "sra"
     assert rsa.to_dict() == sra.to_dict()
     experiment, _ = parse_experiment(get_config("locomotion", base + ",ordering=rsa"))
-    assert experiment.eval.target_return == 0.4  # the dataset's target, as the S, R, A run
+    assert experiment.eval.target_return_from_data  # the data's target, as the S, R, A run
+    experiment, _ = parse_experiment(get_config("locomotion", base + ",ordering=rsa,target=paper"))
+    assert experiment.eval.target_return == 0.4  # the paper's target of the dataset
 
 
 def test_ablation_and_compositional_switches():

@@ -41,6 +41,7 @@ from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, 
 from dstacks_jax.baselines.recipes import register_recipe
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
                                  OptimizerConfig, StackConfig, UnetConfig)
+from dstacks_jax.data.windows import best_start_return
 from dstacks_jax.envs.evaluate import Policy
 from dstacks_jax.modules.action import make_action_mlp
 from dstacks_jax.modules.base import Context, Module, Window
@@ -73,7 +74,13 @@ class DecisionDiffuserConfig:
     batch_size: 64 = the release's batch 32 x gradient_accumulate_every 2 (the same gradient).
     steps_per_call: optimiser steps per train_steps call (runner bookkeeping, not a paper value).
     target_return: the constant return a "return" plan is conditioned on, in the data's scaled
-      units (discounted return-to-go / returns_scale): 0.9 (release `test_ret`).
+      units (discounted return-to-go / returns_scale); the release's `test_ret` is 0.9, used
+      with target_return_from_data=False.
+    target_return_from_data: True (ours, the default): the best return an episode of the
+      training data starts with (`data.best_start_return`, on the penalised rewards DD trains
+      on). The release's 0.9 was chosen for D4RL's files; our generated datasets are weaker and
+      0.9 lies above every return they hold (hopper-medium: the best start return is 0.46), so
+      a plan conditioned on it asks for returns the model never saw.
     termination_penalty: added to the reward of a terminal step before the returns-to-go the
       model is conditioned on are computed (release `termination_penalty` -100).
     goal_zero_rest: "position" goals: the non-goal observation dims (Maze2D velocities) are
@@ -94,7 +101,8 @@ class DecisionDiffuserConfig:
     inverse_optimizer: OptimizerConfig = _DD_OPTIMIZER
     batch_size: int = 64
     steps_per_call: int = 100
-    target_return: float = 0.9
+    target_return: float = 0.0
+    target_return_from_data: bool = True
     termination_penalty: float = -100.0
     goal_zero_rest: bool = True
     normalizer: str = "cdf"
@@ -135,6 +143,11 @@ def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
         raise ConfigError(f"DecisionDiffuserConfig.horizon must be an int >= 2 (the action "
                           f"needs the planned next observation) or 0 (by Maze2D layout), got "
                           f"{cfg.horizon!r}")
+    if cfg.target_return_from_data and cfg.target_return != 0.0:
+        raise ConfigError(f"DecisionDiffuserConfig.target_return={cfg.target_return} with "
+                          f"target_return_from_data=True: the target would be taken from the "
+                          f"data and this value ignored; set target_return_from_data=False to "
+                          f"use it")
     d = cfg.diffusion
     check_choice(cfg, "diffusion.sampler", d.sampler, ("ddpm", "ddim"))
     check_choice(cfg, "inverse_dynamics.activation", cfg.inverse_dynamics.activation, ACTIVATIONS)
@@ -174,6 +187,8 @@ class DecisionDiffuserParts(NamedTuple):
       parameters); target_return and guidance_weight (traced; None = the config's) set a
       "return" plan's condition and guidance.
     action(state, plan [H, obs_dim]) -> [act_dim] env units: f(plan[0], plan[1]) (EMA).
+    derived: {"target_return": the condition of a "return" plan, "target_return_from_data"}
+      ({} for "position" plans).
     """
 
     init: Callable
@@ -183,6 +198,7 @@ class DecisionDiffuserParts(NamedTuple):
     model: SequenceDiffusion
     plan: Callable
     action: Callable
+    derived: dict
 
 
 def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
@@ -196,6 +212,9 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
     normalizers = data.normalizers
     goal_dims, rest_dims = inpainted_goal_dims("dd", data, cfg.goal_zero_rest)
     returns = goal_dims is None
+    if returns and cfg.target_return_from_data:
+        cfg = dataclasses.replace(cfg, target_return=best_start_return(
+            data.train, data.gamma, data.returns_scale, cfg.termination_penalty))
     # A "position" goal is inpainted: no condition to guide with.
     dcfg = (cfg.diffusion if returns else
             dataclasses.replace(cfg.diffusion, use_guidance=False, cond_dropout=0.0))
@@ -255,13 +274,16 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
 
         return Policy(init=init_fn, act=act)
 
-    return DecisionDiffuserParts(init, train_steps, policy, modules, model, plan, action)
+    derived = (dict(target_return=float(cfg.target_return),
+                    target_return_from_data=cfg.target_return_from_data) if returns else {})
+    return DecisionDiffuserParts(init, train_steps, policy, modules, model, plan, action, derived)
 
 
 def make_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData) -> OfflineMethod:
     """The registry's make_method: init / train_steps / policy of `build_decision_diffuser`."""
     parts = build_decision_diffuser(cfg, data)
-    return OfflineMethod(init=parts.init, train_steps=parts.train_steps, policy=parts.policy)
+    return OfflineMethod(init=parts.init, train_steps=parts.train_steps, policy=parts.policy,
+                         derived=parts.derived)
 
 
 register(MethodSpec(name="dd", config_type=DecisionDiffuserConfig,

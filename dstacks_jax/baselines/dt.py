@@ -243,7 +243,8 @@ def make_dt(cfg: DTConfig, data: MethodData) -> OfflineMethod:
     def policy(state: DTState) -> Policy:
         return dt_policy(net, state.params, data.normalizers, k, target, cfg.return_scale)
 
-    return OfflineMethod(init=init, train_steps=train_steps, policy=policy)
+    return OfflineMethod(init=init, train_steps=train_steps, policy=policy,
+                         derived={"target_return_raw": target * cfg.return_scale})
 
 
 def dt_policy(net: DecisionTransformerNet, params: dict, normalizers, k: int,

@@ -19,7 +19,8 @@ not (its recipe says which). A `Policy` takes and returns env units.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple, Sequence
+import types
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import jax
 
@@ -64,11 +65,14 @@ class OfflineMethod(NamedTuple):
       Deterministic given (state, key): the runner derives the key from the step, so a resumed
       run repeats an uninterrupted one exactly.
     policy(state) -> envs.evaluate.Policy acting in env units.
+    derived: settings the method derived from its data (e.g. the target return it conditions
+      on); eval.json records them.
     """
 
     init: Callable[[jax.Array], Any]
     train_steps: Callable[[Any, jax.Array], tuple[Any, dict]]
     policy: Callable[[Any], Policy]
+    derived: Mapping[str, Any] = types.MappingProxyType({})
 
 
 class MethodSpec(NamedTuple):

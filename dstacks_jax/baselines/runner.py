@@ -321,6 +321,7 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
         "return_mean": float(np.mean(result.returns)),
         "versions": library_versions(),
     }
+    report.update(dict(method.derived))
     report.update(maze2d_goal_reaching(name, result))
     if workdir is None:
         return report

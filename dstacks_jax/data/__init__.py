@@ -31,6 +31,7 @@ from dstacks_jax.data.normalizers import (
 from dstacks_jax.data.windows import (
     Batch,
     WindowedDataset,
+    best_start_return,
     make_batch_sampler,
     make_windowed_dataset,
     returns_to_go,
@@ -39,7 +40,8 @@ from dstacks_jax.data.windows import (
 
 __all__ = [
     "NORMALIZERS", "Batch", "CDFNormalizer", "DataNormalizers", "DatasetError", "Episodes",
-    "GaussianNormalizer", "MinMaxNormalizer", "Normalizer", "WindowedDataset", "check_dims",
+    "GaussianNormalizer", "MinMaxNormalizer", "Normalizer", "WindowedDataset", "best_start_return",
+    "check_dims",
     "concatenate_episodes", "data_normalizers_from_dict", "data_normalizers_to_dict",
     "fit_data_normalizers", "fit_normalizer", "load_episodes", "make_batch_sampler",
     "make_windowed_dataset", "normalizer_from_dict", "normalizer_to_dict", "read_d4rl_hdf5",

@@ -30,6 +30,7 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
 
     env = make_experiment_env(experiment)
     check_env_fits(env, stack, experiment)
+    experiment = with_resolved_target(experiment, stack)
     ecfg = experiment.eval
     # Weights and target are arguments of the compiled rollout: one compile per stack shape.
     target = ecfg.target_return if stack.config.goal_kind == "return" else None
@@ -41,10 +42,28 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     with bar:
         result = run(jax.random.PRNGKey(ecfg.seed), stack.planner_inputs(params, target))
     report = evaluation_report(experiment, result, step, time.perf_counter() - start,
-                               scored_as=env.name, planner=planner_settings(stack))
+                               scored_as=env.name, planner=planner_settings(stack),
+                               target_return=target)
     if workdir is not None:
         write_evaluation(workdir, experiment, result, report)
     return report
+
+
+def with_resolved_target(experiment: ExperimentConfig, stack: DecisionStack
+                         ) -> ExperimentConfig:
+    """`experiment` with eval.target_return set from the dataset when eval.target_return_from_data
+    asks for it (a return-conditioned stack only): the best scaled return-to-go an episode of
+    the experiment's data starts with (`data.best_start_return`, the data config's gamma and
+    returns_scale). Otherwise `experiment` unchanged."""
+    ecfg = experiment.eval
+    if not ecfg.target_return_from_data or stack.config.goal_kind != "return":
+        return experiment
+    from dstacks_jax.data.windows import best_start_return
+    from dstacks_jax.experiment.datasets import load_experiment_episodes
+
+    data = experiment.data
+    target = best_start_return(load_experiment_episodes(data), data.gamma, data.returns_scale)
+    return dataclasses.replace(experiment, eval=dataclasses.replace(ecfg, target_return=target))
 
 
 # Stack settings that only the planner reads (no trained parameter depends on them). Evaluating a
@@ -132,12 +151,14 @@ def planner_settings(stack: DecisionStack) -> dict:
 
 
 def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
-                      wall_time_s: float, scored_as: str, planner: dict | None = None) -> dict:
+                      wall_time_s: float, scored_as: str, planner: dict | None = None,
+                      target_return: float | None = None) -> dict:
     """The eval.json record of one EvalResult: per-episode returns, lengths and scores, their
     mean and standard error, and what produced them (training seed, evaluation seed, device,
     library versions, and for a stack the planner settings used, `planner_settings`).
     scored_as: the env name whose D4RL reference returns gave the scores (e.g.
-    maze2d-umaze-dense)."""
+    maze2d-umaze-dense). target_return: the scaled return a return-conditioned stack was asked
+    for (recorded with whether it came from the data)."""
     from dstacks_jax.report import library_versions
 
     ecfg = experiment.eval
@@ -155,6 +176,9 @@ def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
     }
     if planner is not None:
         report["planner"] = planner
+    if target_return is not None:
+        report["target_return"] = target_return
+        report["target_return_from_data"] = ecfg.target_return_from_data
     report.update(maze2d_goal_reaching(report["env"], result))
     return report
 

@@ -109,13 +109,15 @@ def evaluate_stack_seeds(stack: DecisionStack, params: dict, experiment: Experim
     from dstacks_jax.envs.evaluate import make_sweep_evaluate
     from dstacks_jax.experiment.environment import make_experiment_env
     from dstacks_jax.experiment.evaluation import (check_env_fits, evaluation_report,
-                                                   planner_settings, write_evaluation)
+                                                   planner_settings, with_resolved_target,
+                                                   write_evaluation)
 
     seeds = check_seeds(seeds)
     if workdirs is not None and len(workdirs) != len(seeds):
         raise ValueError(f"{len(seeds)} seeds but {len(workdirs)} work directories")
     env = make_experiment_env(experiment)
     check_env_fits(env, stack, experiment)
+    experiment = with_resolved_target(experiment, stack)
     ecfg = experiment.eval
     target = ecfg.target_return if stack.config.goal_kind == "return" else None
     inputs = stack.planner_inputs(params, target)
@@ -134,7 +136,7 @@ def evaluate_stack_seeds(stack: DecisionStack, params: dict, experiment: Experim
     for index, (seed, result) in enumerate(zip(seeds, results)):
         seed_experiment = dataclasses.replace(experiment, seed=seed)
         report = evaluation_report(seed_experiment, result, step, wall, scored_as=env.name,
-                                   planner=planner)
+                                   planner=planner, target_return=target)
         report["seeds_in_rollout"] = len(seeds)
         if workdirs is not None:
             write_evaluation(workdirs[index], seed_experiment, result, report)

@@ -47,6 +47,11 @@ def parse_experiment(config: Any) -> tuple[ExperimentConfig, dict]:
     if derived:
         raise ConfigError(f"stack.{derived[0]} is taken from the dataset; remove it from the config")
     experiment = from_dict(ExperimentConfig, values)
+    if experiment.eval.target_return_from_data and experiment.eval.target_return != 0.0:
+        raise ConfigError(
+            f"eval.target_return={experiment.eval.target_return} with "
+            f"eval.target_return_from_data=True: the target would be taken from the data and "
+            f"this value ignored; set eval.target_return_from_data=False to use it")
     # Check the stack keys now (with placeholder sizes) so a typo fails before any data work.
     from_dict(StackConfig, {**stack_fields, "obs_dim": 1, "act_dim": 1, "goal_dim": 1}, "stack")
     return experiment, stack_fields
