@@ -204,9 +204,11 @@ class EnvConfig:
 class EvalConfig:
     num_episodes: int = 15
     target_return: float = 0.0  # scaled units; used by return-conditioned stacks
-    # True: target_return is replaced by the best return an episode of the dataset starts with
-    # (data.best_start_return), resolved when the run evaluates and written to eval.json
+    # True: target_return is replaced by the target_return_quantile of the returns the dataset's
+    # episodes start with (data.start_return; 1.0 = the best), resolved when the run evaluates
+    # and written to eval.json
     target_return_from_data: bool = False
+    target_return_quantile: float = 1.0
     max_steps: int = 0  # 0 = the env's episode length
     backend: str = "auto"  # auto | mjx | cpu (MuJoCo C physics, jitted planner)
     use_ema: bool = True

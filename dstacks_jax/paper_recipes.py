@@ -53,15 +53,17 @@ TARGET_RETURN = {
     ("halfcheetah", "medium-expert"): 0.8,
 }
 # Where a run's target return comes from. "paper": TARGET_RETURN, chosen by the paper for
-# D4RL's files. "data" (ours, the default): the best scaled return-to-go an episode of the
-# training data starts with (data.best_start_return), resolved when the run evaluates and
-# recorded in eval.json. Our generated datasets are weaker than D4RL's: on hopper-medium the
+# D4RL's files. "data" (ours, the default): the TARGET_START_QUANTILE of the scaled returns-to-go
+# the training data's episodes start with (data.start_return), resolved when the run evaluates
+# and recorded in eval.json. Our generated datasets are weaker than D4RL's: on hopper-medium the
 # best start return is 0.46 and every return-to-go lies below 0.79, so the paper's 0.85 asks the
-# planner for returns it never saw (at budget=cpu, one checkpoint scored 1.8 at 0.85 and 15.1
-# at 0.45; docs/reproduction.md). Decision Transformer's recipe (baselines/recipes.py) likewise
-# asks for the best episode return of its data, and Decision Diffuser's for the best start
-# return.
+# planner for returns it never saw (docs/hyperparameters.md has the measurements). Decision
+# Diffuser's baseline takes the same rule; Decision Transformer's recipe asks for the best
+# episode return of its data.
 TARGET_RETURN_CHOICES = ("data", "paper")
+# The quantile, chosen on evaluation seed 2000 (the tables report seed 1000) with two budget=cpu
+# hopper-medium checkpoints of the stack: docs/hyperparameters.md.
+TARGET_START_QUANTILE = 0.9
 # Classifier-free guidance weight and sampling temperature of the observation diffusion model.
 GUIDANCE_WEIGHT = {"mdp": 1.8, "pomdp": 2.2}
 TEMPERATURE = {"mdp": 0.1, "pomdp": 0.5}
@@ -325,11 +327,12 @@ def paper_train(budget: float = 1.0) -> ml_collections.ConfigDict:
 def paper_eval(target_return: float = 0.0, from_data: bool = False
                ) -> ml_collections.ConfigDict:
     """15 episodes at the env's episode length, EMA parameters, seeds apart from training's;
-    from_data: the target return is the data's best start return (TARGET_RETURN_CHOICES)."""
+    from_data: the target return is the TARGET_START_QUANTILE of the data's start returns
+    (TARGET_RETURN_CHOICES)."""
     return ml_collections.ConfigDict(dict(
         num_episodes=EVAL_EPISODES, target_return=target_return,
-        target_return_from_data=from_data, max_steps=0, backend="auto", use_ema=True,
-        seed=1000, save_trajectories=8))
+        target_return_from_data=from_data, target_return_quantile=TARGET_START_QUANTILE,
+        max_steps=0, backend="auto", use_ema=True, seed=1000, save_trajectories=8))
 
 
 def _data(name: str, *, returns_scale: float, reward_scale: float, num_steps: int = 0

@@ -124,6 +124,7 @@ def test_locomotion_paper_values():
         "walker2d-medium-replay", "walker2d", "")
     assert experiment.data.returns_scale == 550.0
     assert experiment.eval.target_return_from_data and experiment.eval.target_return == 0.0
+    assert experiment.eval.target_return_quantile == 0.9
     paper, _ = parse_experiment(get_config("locomotion", "walker2d-medium-replay,target=paper"))
     assert not paper.eval.target_return_from_data and paper.eval.target_return == 0.65
     assert experiment.train.steps == 2_000_000 and experiment.train.batch_size == 32

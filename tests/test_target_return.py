@@ -1,5 +1,5 @@
-"""The test-time target return taken from the data: the best return an episode starts with,
-resolved for the stack's evaluation and for Decision Diffuser, recorded where it is used."""
+"""The test-time target return taken from the data: a quantile of the returns the episodes start
+with, resolved for the stack's evaluation and for Decision Diffuser, recorded where it is used."""
 
 import dataclasses
 import json
@@ -8,6 +8,7 @@ import types
 import numpy as np
 import pytest
 
+from dstacks_jax import paper_recipes
 from dstacks_jax import planner as planner_lib
 from dstacks_jax.baselines import decision_diffuser as dd
 from dstacks_jax.baselines.method import MethodData
@@ -15,7 +16,7 @@ from dstacks_jax.configs import ConfigError, DataConfig, EvalConfig, ExperimentC
 from dstacks_jax.data.episodes import Episodes
 from dstacks_jax.data.hdf5 import write_d4rl_hdf5
 from dstacks_jax.data.normalizers import fit_data_normalizers
-from dstacks_jax.data.windows import best_start_return
+from dstacks_jax.data.windows import start_return
 from dstacks_jax.experiment.evaluation import with_resolved_target
 from dstacks_jax.experiment.spec import parse_experiment
 from dstacks_jax.testing import synthetic_episodes
@@ -31,16 +32,21 @@ def _two_episodes(terminal_second: bool = False) -> Episodes:
                               source="two")
 
 
-def test_best_start_return_is_the_best_discounted_return_from_a_first_step():
+def test_start_return_is_a_quantile_of_the_discounted_returns_from_first_steps():
     gamma = 0.5
     # A starts with 1 + 0.5 + 0.25 = 1.75, B with 4 + 0 = 4; steps inside episodes do not count.
-    assert best_start_return(_two_episodes(), gamma, 2.0) == pytest.approx(4.0 / 2.0)
+    assert start_return(_two_episodes(), gamma, 2.0) == pytest.approx(4.0 / 2.0)
+    assert start_return(_two_episodes(), gamma, 2.0, quantile=0.0) == pytest.approx(1.75 / 2.0)
+    halfway = (1.75 + 0.5 * (4.0 - 1.75)) / 2.0
+    assert start_return(_two_episodes(), gamma, 2.0, quantile=0.5) == pytest.approx(halfway)
     # B ending in a fall: the penalty at its terminal step is discounted once (4 - 0.5 * 10).
-    fallen = best_start_return(_two_episodes(terminal_second=True), gamma, 2.0,
-                               termination_penalty=-10.0)
+    fallen = start_return(_two_episodes(terminal_second=True), gamma, 2.0,
+                          termination_penalty=-10.0)
     assert fallen == pytest.approx(1.75 / 2.0)  # A is now the best start
     with pytest.raises(ValueError, match="returns_scale"):
-        best_start_return(_two_episodes(), gamma, 0.0)
+        start_return(_two_episodes(), gamma, 0.0)
+    with pytest.raises(ValueError, match="quantile"):
+        start_return(_two_episodes(), gamma, 1.0, quantile=1.5)
 
 
 def _stack(goal_kind: str):
@@ -52,11 +58,13 @@ def test_evaluation_resolves_the_target_from_the_experiments_data(tmp_path):
     path = str(tmp_path / "toy.hdf5")
     write_d4rl_hdf5(path, episodes)
     data = DataConfig(path=path, gamma=0.97, returns_scale=7.0)
-    experiment = ExperimentConfig(data=data, eval=EvalConfig(target_return_from_data=True))
+    experiment = ExperimentConfig(data=data, eval=EvalConfig(target_return_from_data=True,
+                                                             target_return_quantile=0.75))
     resolved = with_resolved_target(experiment, _stack("return"))
-    expected = best_start_return(episodes, 0.97, 7.0)
+    expected = start_return(episodes, 0.97, 7.0, 0.75)
     assert resolved.eval.target_return == pytest.approx(expected)
-    assert expected != 0.0 and resolved.eval.num_episodes == experiment.eval.num_episodes
+    assert expected != 0.0 and expected < start_return(episodes, 0.97, 7.0)
+    assert resolved.eval.num_episodes == experiment.eval.num_episodes
     # Goal-reaching stacks and explicit targets are left alone.
     assert with_resolved_target(experiment, _stack("hindsight")) is experiment
     explicit = dataclasses.replace(experiment, eval=EvalConfig(target_return=0.3))
@@ -66,6 +74,9 @@ def test_evaluation_resolves_the_target_from_the_experiments_data(tmp_path):
 def test_a_target_and_the_data_rule_together_are_a_config_error():
     with pytest.raises(ConfigError, match="target_return_from_data"):
         parse_experiment({"eval": {"target_return": 0.5, "target_return_from_data": True}})
+    with pytest.raises(ConfigError, match="target_return_quantile"):
+        parse_experiment({"eval": {"target_return_from_data": True,
+                                   "target_return_quantile": 90.0}})
     experiment, _ = parse_experiment({"eval": {"target_return": 0.5}})
     assert experiment.eval.target_return == 0.5
 
@@ -82,9 +93,11 @@ def test_decision_diffuser_conditions_on_the_datas_best_start_return():
                                               num_steps=2), normalizer="")
     data = _dd_data()
     parts = dd.build_decision_diffuser(dd.DecisionDiffuserConfig(**tiny), data)
-    expected = best_start_return(data.train, 0.99, 10.0, termination_penalty=-100.0)
+    quantile = paper_recipes.TARGET_START_QUANTILE  # the stack's rule
+    expected = start_return(data.train, 0.99, 10.0, quantile, termination_penalty=-100.0)
     assert parts.derived == {"target_return": pytest.approx(expected),
-                             "target_return_from_data": True}
+                             "target_return_from_data": True,
+                             "target_return_quantile": quantile}
     release = dd.DecisionDiffuserConfig(**tiny, target_return=0.9,
                                         target_return_from_data=False)
     assert dd.build_decision_diffuser(release, data).derived["target_return"] == 0.9
@@ -104,3 +117,24 @@ def test_a_loaded_planner_takes_the_target_its_evaluation_used(tmp_path):
     (tmp_path / "eval.json").unlink()
     write("config.json", {"eval": {"target_return": 0.8}})
     assert planner_lib._target_return(str(tmp_path)) == 0.8
+
+
+def test_a_decision_diffuser_run_is_evaluated_at_another_target_but_not_retrained(tmp_path):
+    """The target is an evaluation setting of DD: a work dir trained with the release's 0.9
+    takes the data's target; a changed trained setting still fails."""
+    from dstacks_jax.baselines.runner import trained_settings, write_resolved_config
+
+    def resolved(**method_config):
+        return {"method": "dd", "train": {"steps": 10}, "env": {}, "eval": {},
+                "method_config": {"horizon": 32, **method_config}}
+
+    workdir = str(tmp_path / "dd")
+    write_resolved_config(workdir, resolved(target_return=0.9))
+    write_resolved_config(workdir, resolved(target_return=0.0, target_return_from_data=True,
+                                            target_return_quantile=0.9))
+    with open(tmp_path / "dd" / "config.json") as f:
+        assert json.load(f)["method_config"]["target_return_from_data"] is True
+    with pytest.raises(ConfigError, match="different configuration.*method_config"):
+        write_resolved_config(workdir, resolved(horizon=16, target_return=0.0))
+    assert trained_settings("dd", {"horizon": 32, "target_return": 0.9}) == {"horizon": 32}
+    assert trained_settings("bc", {"target_return": 0.9}) == {"target_return": 0.9}

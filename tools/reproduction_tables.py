@@ -256,6 +256,13 @@ _MAZE_NAMES = {c.key: c.label for c in MAZE2D_COLUMNS}
 LOCOMOTION_COLUMNS = (
     Column("stack", "DS", "dstacks run --config experiments/locomotion.py:{arg},budget=cpu "
            "--seeds 0,1,2 --workdir {root}/{dataset}/stack"),
+    # The same checkpoints conditioned on the paper's target return (a planner setting).
+    Column("stack_paper_target", "DS (the paper's target return)",
+           "for s in 0 1 2; do mkdir -p {root}/{dataset}/stack_paper_target/seed_$s && cp -r "
+           "{root}/{dataset}/stack/seed_$s/checkpoints {root}/{dataset}/stack/seed_$s/config.json "
+           "{root}/{dataset}/stack/seed_$s/metrics.jsonl {root}/{dataset}/stack_paper_target/"
+           "seed_$s/; done && dstacks evaluate --config experiments/locomotion.py:{arg},"
+           "budget=cpu,target=paper --seeds 0,1,2 --workdir {root}/{dataset}/stack_paper_target"),
     Column("stack_no_reward", "DS (no reward module)",
            "dstacks run --config experiments/locomotion.py:{arg},budget=cpu --seeds 0,1,2 "
            "--config.stack.use_reward=false --workdir {root}/{dataset}/stack_no_reward"),
@@ -309,7 +316,12 @@ TABLES = (
           arg=lambda dataset: dataset,
           notes=("BC, IQL and CQL train for the table's optimiser steps; their papers' recipes "
                  "run 1M. An episode's length is in its eval.json: a policy that stands still "
-                 "lasts all 1,000 steps and collects only hopper's alive bonus.",),
+                 "lasts all 1,000 steps and collects only hopper's alive bonus.",
+                 "DS and DD condition on the 0.9 quantile of the returns the dataset's episodes "
+                 "start with (experiments/locomotion.py, target=data; eval.json records the "
+                 "value), chosen on evaluation seed 2000; the tables evaluate on seed 1000. The "
+                 "paper's targets were chosen for D4RL's files and lie above every return our "
+                 "datasets hold: the column of the paper's target shows what they give."),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
                   Claim("IQL at least matches BC on medium-replay",

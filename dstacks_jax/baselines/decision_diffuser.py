@@ -31,6 +31,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from dstacks_jax import paper_recipes
 from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, check_positive,
                                                     cpu_budget_overrides, env_action,
                                                     goal_observation,
@@ -41,7 +42,7 @@ from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, 
 from dstacks_jax.baselines.recipes import register_recipe
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
                                  OptimizerConfig, StackConfig, UnetConfig)
-from dstacks_jax.data.windows import best_start_return
+from dstacks_jax.data.windows import start_return
 from dstacks_jax.envs.evaluate import Policy
 from dstacks_jax.modules.action import make_action_mlp
 from dstacks_jax.modules.base import Context, Module, Window
@@ -76,11 +77,13 @@ class DecisionDiffuserConfig:
     target_return: the constant return a "return" plan is conditioned on, in the data's scaled
       units (discounted return-to-go / returns_scale); the release's `test_ret` is 0.9, used
       with target_return_from_data=False.
-    target_return_from_data: True (ours, the default): the best return an episode of the
-      training data starts with (`data.best_start_return`, on the penalised rewards DD trains
-      on). The release's 0.9 was chosen for D4RL's files; our generated datasets are weaker and
-      0.9 lies above every return they hold (hopper-medium: the best start return is 0.46), so
-      a plan conditioned on it asks for returns the model never saw.
+    target_return_from_data / target_return_quantile: True (ours, the default): the
+      target_return_quantile of the returns the training episodes start with
+      (`data.start_return`, on the penalised rewards DD trains on), the stack's rule and value
+      (paper_recipes.TARGET_START_QUANTILE). The release's 0.9 was chosen for D4RL's files; our
+      generated datasets are weaker and 0.9 lies above every return they hold (hopper-medium:
+      the best start return is 0.46), so a plan conditioned on it asks for returns the model
+      never saw.
     termination_penalty: added to the reward of a terminal step before the returns-to-go the
       model is conditioned on are computed (release `termination_penalty` -100).
     goal_zero_rest: "position" goals: the non-goal observation dims (Maze2D velocities) are
@@ -103,6 +106,7 @@ class DecisionDiffuserConfig:
     steps_per_call: int = 100
     target_return: float = 0.0
     target_return_from_data: bool = True
+    target_return_quantile: float = paper_recipes.TARGET_START_QUANTILE
     termination_penalty: float = -100.0
     goal_zero_rest: bool = True
     normalizer: str = "cdf"
@@ -148,6 +152,9 @@ def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
                           f"target_return_from_data=True: the target would be taken from the "
                           f"data and this value ignored; set target_return_from_data=False to "
                           f"use it")
+    if not 0.0 <= cfg.target_return_quantile <= 1.0:
+        raise ConfigError(f"DecisionDiffuserConfig.target_return_quantile must lie in [0, 1], "
+                          f"got {cfg.target_return_quantile}")
     d = cfg.diffusion
     check_choice(cfg, "diffusion.sampler", d.sampler, ("ddpm", "ddim"))
     check_choice(cfg, "inverse_dynamics.activation", cfg.inverse_dynamics.activation, ACTIVATIONS)
@@ -187,8 +194,8 @@ class DecisionDiffuserParts(NamedTuple):
       parameters); target_return and guidance_weight (traced; None = the config's) set a
       "return" plan's condition and guidance.
     action(state, plan [H, obs_dim]) -> [act_dim] env units: f(plan[0], plan[1]) (EMA).
-    derived: {"target_return": the condition of a "return" plan, "target_return_from_data"}
-      ({} for "position" plans).
+    derived: {"target_return": the condition of a "return" plan, "target_return_from_data",
+      and its "target_return_quantile" when from the data} ({} for "position" plans).
     """
 
     init: Callable
@@ -213,8 +220,9 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
     goal_dims, rest_dims = inpainted_goal_dims("dd", data, cfg.goal_zero_rest)
     returns = goal_dims is None
     if returns and cfg.target_return_from_data:
-        cfg = dataclasses.replace(cfg, target_return=best_start_return(
-            data.train, data.gamma, data.returns_scale, cfg.termination_penalty))
+        cfg = dataclasses.replace(cfg, target_return=start_return(
+            data.train, data.gamma, data.returns_scale, cfg.target_return_quantile,
+            cfg.termination_penalty))
     # A "position" goal is inpainted: no condition to guide with.
     dcfg = (cfg.diffusion if returns else
             dataclasses.replace(cfg.diffusion, use_guidance=False, cond_dropout=0.0))
@@ -276,6 +284,8 @@ def build_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData
 
     derived = (dict(target_return=float(cfg.target_return),
                     target_return_from_data=cfg.target_return_from_data) if returns else {})
+    if returns and cfg.target_return_from_data:
+        derived["target_return_quantile"] = cfg.target_return_quantile
     return DecisionDiffuserParts(init, train_steps, policy, modules, model, plan, action, derived)
 
 
@@ -287,7 +297,9 @@ def make_decision_diffuser(cfg: DecisionDiffuserConfig, data: MethodData) -> Off
 
 
 register(MethodSpec(name="dd", config_type=DecisionDiffuserConfig,
-                    make_method=make_decision_diffuser))
+                    make_method=make_decision_diffuser,
+                    evaluation_fields=("target_return", "target_return_from_data",
+                                       "target_return_quantile")))
 register_recipe("dd", {f.name: getattr(DecisionDiffuserConfig, f.name)
                        for f in dataclasses.fields(DecisionDiffuserConfig)},
                 maze2d=MAZE2D, smoke=SMOKE, cpu=cpu_budget, train_steps=TRAIN_STEPS,

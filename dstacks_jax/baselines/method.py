@@ -84,11 +84,14 @@ class MethodSpec(NamedTuple):
       train_steps call; the runner counts steps with it, and train.steps / log_every /
       checkpoint_every must be multiples of it.
     make_method(cfg, data) -> OfflineMethod; validates cfg, raising ConfigError naming the field.
+    evaluation_fields: config fields that only evaluation reads (e.g. a target return): a
+      checkpoint trained with other values may be resumed or evaluated with these.
     """
 
     name: str
     config_type: type
     make_method: Callable[[Any, MethodData], OfflineMethod]
+    evaluation_fields: tuple[str, ...] = ()
 
 
 METHODS: dict[str, MethodSpec] = {}

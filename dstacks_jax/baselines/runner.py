@@ -32,7 +32,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 import dstacks_jax
-from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, get_method
+from dstacks_jax.baselines.method import (METHODS, MethodData, MethodSpec, OfflineMethod,
+                                          get_method)
 from dstacks_jax.configs import (ConfigError, DataConfig, EnvConfig, EvalConfig,
                                  ExperimentConfig, from_dict, to_dict)
 from dstacks_jax.data.episodes import split_by_episode
@@ -147,15 +148,26 @@ def resolved_config(experiment: BaselineExperiment, method_cfg: Any) -> dict:
     return {**to_dict(experiment), "method_config": to_dict(method_cfg)}
 
 
+def trained_settings(method: str, method_config: dict) -> dict:
+    """`method_config` without the method's evaluation_fields: what a checkpoint's training
+    depends on (resumes and evaluations compare this)."""
+    spec = METHODS.get(method)
+    skip = set(spec.evaluation_fields) if spec is not None else set()
+    return {k: v for k, v in method_config.items() if k not in skip}
+
+
 def write_resolved_config(workdir: str, resolved: dict) -> None:
-    """config.json; an existing one must agree except train.steps, env and eval."""
+    """config.json; an existing one must agree except train.steps, env, eval and the method's
+    evaluation_fields."""
     os.makedirs(workdir, exist_ok=True)
     path = os.path.join(workdir, RESOLVED_CONFIG_FILE)
     if os.path.exists(path):
         with open(path) as f:
             previous = json.load(f)
         comparable = lambda c: {**c, "train": {**c.get("train", {}), "steps": None},
-                                "env": None, "eval": None}
+                                "env": None, "eval": None,
+                                "method_config": trained_settings(c.get("method"),
+                                                                  c.get("method_config", {}))}
         old, new = comparable(previous), comparable(resolved)
         if old != new:
             changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
@@ -206,8 +218,9 @@ def restore_method_checkpoint(directory: str, method: OfflineMethod, key: jax.Ar
         if meta.get("format_version") != FORMAT_VERSION:
             raise CheckpointError(f"{directory}: baseline checkpoint format "
                                   f"{meta.get('format_version')} is not {FORMAT_VERSION}")
-        if (meta.get("method"), meta.get("method_config")) != (resolved["method"],
-                                                               resolved["method_config"]):
+        if meta.get("method") != resolved["method"] or \
+                trained_settings(resolved["method"], meta.get("method_config") or {}) != \
+                trained_settings(resolved["method"], resolved["method_config"]):
             raise CheckpointError(
                 f"{directory} holds a checkpoint of method {meta.get('method')!r} with config "
                 f"{meta.get('method_config')}; resuming would mix runs. Use another work "

@@ -31,20 +31,19 @@ from dstacks_jax.data.normalizers import (
 from dstacks_jax.data.windows import (
     Batch,
     WindowedDataset,
-    best_start_return,
     make_batch_sampler,
     make_windowed_dataset,
     returns_to_go,
     sample_batch,
+    start_return,
 )
 
 __all__ = [
     "NORMALIZERS", "Batch", "CDFNormalizer", "DataNormalizers", "DatasetError", "Episodes",
-    "GaussianNormalizer", "MinMaxNormalizer", "Normalizer", "WindowedDataset", "best_start_return",
-    "check_dims",
+    "GaussianNormalizer", "MinMaxNormalizer", "Normalizer", "WindowedDataset", "check_dims",
     "concatenate_episodes", "data_normalizers_from_dict", "data_normalizers_to_dict",
     "fit_data_normalizers", "fit_normalizer", "load_episodes", "make_batch_sampler",
     "make_windowed_dataset", "normalizer_from_dict", "normalizer_to_dict", "read_d4rl_hdf5",
-    "read_minari", "returns_to_go", "sample_batch", "split_by_episode", "write_d4rl_hdf5",
-    "write_minari",
+    "read_minari", "returns_to_go", "sample_batch", "split_by_episode", "start_return",
+    "write_d4rl_hdf5", "write_minari",
 ]

@@ -108,24 +108,27 @@ class Batch:
     start_rows: jax.Array | None = None
 
 
-def best_start_return(episodes: Episodes, gamma: float, returns_scale: float,
-                      termination_penalty: float = 0.0) -> float:
-    """The highest scaled discounted return-to-go any episode of `episodes` starts with:
-    max over episodes of returns_to_go(...)[first step] / returns_scale.
+def start_return(episodes: Episodes, gamma: float, returns_scale: float, quantile: float = 1.0,
+                 termination_penalty: float = 0.0) -> float:
+    """The `quantile` (1.0: the best) of the scaled discounted returns-to-go the episodes of
+    `episodes` start with: returns_to_go(...)[first step] / returns_scale, over episodes.
 
     A return-conditioned planner evaluated from an env's initial state is asked for a return
-    from a start state; this is the best such return the data shows, so the most a target can
-    ask without leaving the data (Decision Transformer's recipe asks for the best episode
-    return in the same spirit). termination_penalty is added to the reward of every terminal
-    step first, as methods that train on penalised returns (Diffuser, Decision Diffuser) do.
+    from a start state; the best start return is the most a target can ask without leaving the
+    data, and a lower quantile stays where the data is denser. termination_penalty is added to
+    the reward of every terminal step first, as methods that train on penalised returns
+    (Diffuser, Decision Diffuser) do.
     """
     if returns_scale <= 0:
         raise ValueError(f"returns_scale: expected a positive value, got {returns_scale}")
+    if not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"quantile: expected a value in [0, 1], got {quantile}")
     rewards = np.asarray(episodes.rewards, np.float64)
     if termination_penalty:
         rewards = rewards + termination_penalty * np.asarray(episodes.terminals, np.float64)
     rtg = returns_to_go(rewards, episodes.episode_starts, episodes.episode_lengths, gamma)
-    return float(rtg[np.asarray(episodes.episode_starts)].max() / returns_scale)
+    starts = rtg[np.asarray(episodes.episode_starts)].astype(np.float64)
+    return float(np.quantile(starts, quantile) / returns_scale)
 
 
 def _resolve(name: str, explicit: Any, carried: Any, default: Any) -> Any:

@@ -52,17 +52,18 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
 def with_resolved_target(experiment: ExperimentConfig, stack: DecisionStack
                          ) -> ExperimentConfig:
     """`experiment` with eval.target_return set from the dataset when eval.target_return_from_data
-    asks for it (a return-conditioned stack only): the best scaled return-to-go an episode of
-    the experiment's data starts with (`data.best_start_return`, the data config's gamma and
-    returns_scale). Otherwise `experiment` unchanged."""
+    asks for it (a return-conditioned stack only): the eval.target_return_quantile of the scaled
+    returns-to-go the episodes of the experiment's data start with (`data.start_return`, the
+    data config's gamma and returns_scale). Otherwise `experiment` unchanged."""
     ecfg = experiment.eval
     if not ecfg.target_return_from_data or stack.config.goal_kind != "return":
         return experiment
-    from dstacks_jax.data.windows import best_start_return
+    from dstacks_jax.data.windows import start_return
     from dstacks_jax.experiment.datasets import load_experiment_episodes
 
     data = experiment.data
-    target = best_start_return(load_experiment_episodes(data), data.gamma, data.returns_scale)
+    target = start_return(load_experiment_episodes(data), data.gamma, data.returns_scale,
+                          ecfg.target_return_quantile)
     return dataclasses.replace(experiment, eval=dataclasses.replace(ecfg, target_return=target))
 
 
@@ -179,6 +180,8 @@ def evaluation_report(experiment: ExperimentConfig, result, step: int | None,
     if target_return is not None:
         report["target_return"] = target_return
         report["target_return_from_data"] = ecfg.target_return_from_data
+        if ecfg.target_return_from_data:
+            report["target_return_quantile"] = ecfg.target_return_quantile
     report.update(maze2d_goal_reaching(report["env"], result))
     return report
 

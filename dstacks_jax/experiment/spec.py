@@ -52,6 +52,9 @@ def parse_experiment(config: Any) -> tuple[ExperimentConfig, dict]:
             f"eval.target_return={experiment.eval.target_return} with "
             f"eval.target_return_from_data=True: the target would be taken from the data and "
             f"this value ignored; set eval.target_return_from_data=False to use it")
+    if not 0.0 <= experiment.eval.target_return_quantile <= 1.0:
+        raise ConfigError(f"eval.target_return_quantile must lie in [0, 1] (1 = the best start "
+                          f"return of the data), got {experiment.eval.target_return_quantile}")
     # Check the stack keys now (with placeholder sizes) so a typo fails before any data work.
     from_dict(StackConfig, {**stack_fields, "obs_dim": 1, "act_dim": 1, "goal_dim": 1}, "stack")
     return experiment, stack_fields
