@@ -39,13 +39,14 @@ paper) replanning from the previous plan re-noised to 4 levels, plan of CPU_HORI
 transformers of width 64 (2 + 2 layers, FFN 256) over CPU_CONTEXT past + planned steps, Adam 1e-3
 with EMA 0.99 every step from step 200, CPU_TRAIN_STEPS steps, 15 evaluation episodes of 1,000
 steps per seed. One cell = 3 seeds (--seeds 0,1,2). The numbers are paper_recipes' CPU_*
-constants, which the baselines' budget=cpu (experiments/baselines.py) reads too. On the 2-core
-CPU, extrapolated by FLOPs from the quickstart's measured run (python -m benchmarks.budget_costs,
-results/bench/budgets_cpu.json; no gain assumed from training the seeds in one program): one
-seed trains at about 19 steps/s (0.42 x the quickstart's FLOPs per step; small programs run below
-their FLOP rate on a CPU, so likely slower), one cell about 7.7 min of training + 3.0 min of
-evaluation = about 11 minutes (hopper; walker2d and halfcheetah the same model, 17-dim
-observations: about the same).
+constants, which the baselines' budget=cpu (experiments/baselines.py) reads too. Measured on the
+2-core CPU (the hopper-medium cell, its metrics.jsonl and eval.json in
+results/reproduction/runs/locomotion-mdp; one or two other jobs ran beside it): the 3 seeds in one
+program trained at 1.2 - 2.9 steps/s, 51 min for the 3,000 steps, and their 3 x 15 episodes of
+1,000 steps took 18 min in one rollout: about 70 minutes a cell. (An earlier estimate
+extrapolated by FLOPs from the quickstart, 19 steps/s, was far too optimistic: small programs run
+well below a CPU's FLOP rate.) walker2d and halfcheetah use the same model on 17-dim
+observations: about the same.
 
 Data: data.name='<env>-<dataset>' is looked up in the data directory ($DSTACKS_DATA or
 ~/.dstacks/data, D4RL's file names accepted); locomotion datasets are not generated on demand
@@ -60,9 +61,9 @@ from dstacks_jax import paper_recipes
 CPU_HORIZON = paper_recipes.LOCOMOTION_CPU_HORIZON
 CPU_CONTEXT = paper_recipes.LOCOMOTION_CPU_CONTEXT  # (context_history, context_future)
 CPU_TRAIN_STEPS = paper_recipes.LOCOMOTION_CPU_TRAIN_STEPS
-# Estimated minutes of one cell (3 seeds: training + evaluation of 3 x 15 episodes of 1000 steps)
-# on the 2-core CPU (the docstring says how they were obtained).
-CPU_MINUTES = 11
+# Measured minutes of one cell (3 seeds: training + evaluation of 3 x 15 episodes of 1000 steps)
+# on the 2-core CPU beside other jobs (the docstring says how).
+CPU_MINUTES = 70
 
 
 def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
