@@ -138,3 +138,35 @@ def test_a_decision_diffuser_run_is_evaluated_at_another_target_but_not_retraine
         write_resolved_config(workdir, resolved(horizon=16, target_return=0.0))
     assert trained_settings("dd", {"horizon": 32, "target_return": 0.9}) == {"horizon": 32}
     assert trained_settings("bc", {"target_return": 0.9}) == {"target_return": 0.9}
+
+
+def test_the_choice_record_averages_sweeps_and_names_the_data_quantiles(tmp_path):
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "tools"))
+    import target_return_record
+
+    episodes = synthetic_episodes(num_episodes=5, length=30, obs_dim=3, act_dim=2)
+    data = str(tmp_path / "toy.hdf5")
+    write_d4rl_hdf5(data, episodes)
+    runs = []
+    for seed, scores in enumerate(([10.0, 20.0], [30.0, 0.0])):
+        run = tmp_path / f"seed_{seed}"
+        run.mkdir()
+        rows = [{"value": v, "score_mean": s, "score_stderr": 1.0, "lengths": [5]}
+                for v, s in zip((0.3, 0.4), scores)]
+        with open(run / "sweep_target_return.json", "w") as f:
+            json.dump({"num_episodes": 1, "wall_time_s": 1.0, "device": "cpu",
+                       "backend": "cpu", "values": rows}, f)
+        runs.append(str(run))
+    record = target_return_record.build_record(runs, data, 7.0, 0.97, "the command")
+    assert [row["score_mean"] for row in record["values"]] == [20.0, 10.0]
+    assert record["start_return_quantiles"]["0.9"] == pytest.approx(
+        start_return(episodes, 0.97, 7.0, 0.9))
+    assert record["checkpoints"] == ["seed_0", "seed_1"] and record["command"] == "the command"
+    with open(tmp_path / "seed_1" / "sweep_target_return.json", "w") as f:
+        json.dump({"num_episodes": 1, "wall_time_s": 1.0, "values": [
+            {"value": 0.5, "score_mean": 1.0, "score_stderr": 0.0}]}, f)
+    with pytest.raises(ValueError, match="different target values"):
+        target_return_record.build_record(runs, data, 7.0, 0.97, "")
