@@ -94,7 +94,24 @@ def load_run(directory: str) -> dict:
             "budget": budget_of(config), "device": evaluation.get("device"),
             "versions": evaluation.get("versions"),
             "left_fraction": evaluation.get("goal_reaching", {}).get("left_fraction"),
-            "arrived_fraction": evaluation.get("goal_reaching", {}).get("arrived_fraction")}
+            "arrived_fraction": evaluation.get("goal_reaching", {}).get("arrived_fraction"),
+            **episode_lengths(config, evaluation)}
+
+
+LOCOMOTION_EPISODE_LENGTH = 1000  # D4RL's hopper / walker2d / halfcheetah time limit
+
+
+def episode_lengths(config: dict, evaluation: dict) -> dict:
+    """For a locomotion run: the fraction of its episodes that lasted the whole episode (none
+    fell) and its mean return per step (hopper's and walker2d's alive bonus alone give about 1
+    a step, so a policy that stands still scores a full length at about 1). {} otherwise."""
+    lengths, returns = evaluation.get("lengths"), evaluation.get("returns")
+    if not table_of(config).startswith("locomotion") or not lengths or not returns:
+        return {}
+    full = (config.get("eval") or {}).get("max_steps") or LOCOMOTION_EPISODE_LENGTH
+    lengths, returns = np.asarray(lengths, float), np.asarray(returns, float)
+    return {"full_length_fraction": float(np.mean(lengths >= full)),
+            "return_per_step": float(np.mean(returns / np.maximum(lengths, 1.0)))}
 
 
 def evaluated_config(config: dict, evaluation: dict) -> dict:
@@ -212,6 +229,9 @@ def group_runs(runs: Iterable[dict]) -> list[dict]:
             "versions": _distinct([r["versions"] for r in members if r["versions"]]),
             "arrived_fraction": _mean_or_none([r.get("arrived_fraction") for r in members]),
             "left_fraction": _mean_or_none([r.get("left_fraction") for r in members]),
+            "full_length_fraction": _mean_or_none([r.get("full_length_fraction")
+                                                   for r in members]),
+            "return_per_step": _mean_or_none([r.get("return_per_step") for r in members]),
             "dirs": [r["dir"] for r in members]})
     order = {t: i for i, t in enumerate(TABLE_ORDER)}
     rows.sort(key=lambda r: (order.get(r["table"], len(order)), r["table"], r["dataset"],

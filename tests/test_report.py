@@ -154,3 +154,19 @@ def test_method_is_labelled_by_the_planner_settings_the_evaluation_used(tmp_path
                        "evaluated_without_schedule": "diffusion/transformer/transformer",
                        "evaluated_without_hold": "diffusion/transformer/transformer "
                                                  "[progressive]"}
+
+
+def test_locomotion_rows_say_how_many_episodes_lasted_and_the_return_per_step(tmp_path):
+    # Seed 0: one episode stands for all 1,000 steps (return 1,000), one falls at step 100
+    # (return 300); seed 1: both fall. A Maze2D run gets no such numbers.
+    _run(tmp_path, "seed_0", _config(0), [31.0, 9.0], lengths=[1000, 100],
+         returns=[1000.0, 300.0])
+    _run(tmp_path, "seed_1", _config(1), [5.0, 5.0], lengths=[50, 50], returns=[100.0, 150.0])
+    _run(tmp_path, "maze", _config(2, data="maze2d-umaze"), [50.0], lengths=[300],
+         returns=[10.0])
+    rows = {r["table"]: r for r in report.write_report([str(tmp_path)], str(tmp_path / "out"),
+                                                        plots=False)["rows"]}
+    hopper = rows["locomotion-mdp"]
+    assert hopper["full_length_fraction"] == pytest.approx((0.5 + 0.0) / 2)
+    assert hopper["return_per_step"] == pytest.approx(((1.0 + 3.0) / 2 + (2.0 + 3.0) / 2) / 2)
+    assert rows["maze2d"]["full_length_fraction"] is None

@@ -461,6 +461,24 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
                                        + ("n/a" if left is None else f"{left:.0%}"))
                 lines.append(f"| {d} | " + " | ".join(entries) + " |")
             lines.append("")
+    if any(r.get("full_length_fraction") is not None for r in rows):
+        lines += ["Episodes (locomotion; mean across seeds): the share that lasted all 1,000 "
+                  "steps without falling / the mean return per step. Hopper's alive bonus alone "
+                  "gives about 1 a step: a hopper that stands still lasts 1,000 steps at about 1 "
+                  "(a normalised score near 31) without moving forward.", "",
+                  "| dataset | " + " | ".join(c.label for c in columns) + " |",
+                  "|---|" + "---|" * len(columns)]
+        for d in datasets:
+            entries = []
+            for c in columns:
+                cell = cells.get((d, c.key))
+                if cell is None or cell.get("full_length_fraction") is None:
+                    entries.append("n/a")
+                else:
+                    entries.append(f"{cell['full_length_fraction']:.0%} / "
+                                   f"{cell['return_per_step']:.2f}")
+            lines.append(f"| {d} | " + " | ".join(entries) + " |")
+        lines.append("")
     lines += ["## The paper's claims at this budget", ""]
     lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
     if checks:
