@@ -266,11 +266,24 @@ LOCOMOTION_COLUMNS = (
     Column("stack_no_reward", "DS (no reward module)",
            "dstacks run --config experiments/locomotion.py:{arg},budget=cpu --seeds 0,1,2 "
            "--config.stack.use_reward=false --workdir {root}/{dataset}/stack_no_reward"),
-) + tuple(
-    Column(m, report.BASELINE_NAMES[m], f"for s in 0 1 2; do dstacks run --config "
-           f"experiments/baselines.py:{m},{{arg}},budget=cpu --config.seed=$s "
-           f"--workdir {{root}}/{{dataset}}/{m}/seed_$s; done")
-    for m in ("dd", "diffuser", "dt", "iql", "cql", "bc"))
+)
+_LOCO_BASELINES = {m: Column(m, report.BASELINE_NAMES[m], f"for s in 0 1 2; do dstacks run "
+                             f"--config experiments/baselines.py:{m},{{arg}},budget=cpu "
+                             f"--config.seed=$s --workdir {{root}}/{{dataset}}/{m}/seed_$s; done")
+                   for m in ("dd", "diffuser", "dt", "iql", "cql", "bc")}
+LOCOMOTION_COLUMNS += (
+    _LOCO_BASELINES["dd"],
+    # DD's checkpoints conditioned on its release's target return (an evaluation setting).
+    Column("dd_release_target", "DD (its release's target return 0.9)",
+           "for s in 0 1 2; do mkdir -p {root}/{dataset}/dd_release_target/seed_$s && cp -r "
+           "{root}/{dataset}/dd/seed_$s/checkpoints {root}/{dataset}/dd/seed_$s/config.json "
+           "{root}/{dataset}/dd/seed_$s/data.json {root}/{dataset}/dd/seed_$s/metrics.jsonl "
+           "{root}/{dataset}/dd_release_target/seed_$s/ && dstacks evaluate --config "
+           "experiments/baselines.py:dd,{arg},budget=cpu --config.seed=$s "
+           "--config.method_config.target_return=0.9 "
+           "--config.method_config.target_return_from_data=False "
+           "--workdir {root}/{dataset}/dd_release_target/seed_$s; done"),
+    *(_LOCO_BASELINES[m] for m in ("diffuser", "dt", "iql", "cql", "bc")))
 _LOCO_NAMES = {c.key: c.label for c in LOCOMOTION_COLUMNS}
 _LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")
                              for d in ("medium", "medium-replay", "medium-expert"))
@@ -311,6 +324,8 @@ TABLES = (
                  beats_everywhere("stack", "bc", _LOCO_NAMES)),
            Claim("Decision Stacks is at least DD on the MDP average",
                  average_at_least("stack", "dd", _LOCO_NAMES)),
+           Claim("Decision Stacks is at least DD on the MDP average (DD at its release's "
+                 "target return)", average_at_least("stack", "dd_release_target", _LOCO_NAMES)),
            Claim("reward modelling helps", average_at_least("stack", "stack_no_reward",
                                                             _LOCO_NAMES))),
           arg=lambda dataset: dataset,
@@ -321,7 +336,12 @@ TABLES = (
                  "start with (experiments/locomotion.py, target=data; eval.json records the "
                  "value), chosen on evaluation seed 2000; the tables evaluate on seed 1000. The "
                  "paper's targets were chosen for D4RL's files and lie above every return our "
-                 "datasets hold: the column of the paper's target shows what they give."),
+                 "datasets hold: the columns of the paper's and DD's release's targets show "
+                 "what those give on the same checkpoints.",
+                 "Read a score with the episodes table: a cell near 1.0 per step with most "
+                 "episodes at the full 1,000 steps is a hopper that mostly stands rather than "
+                 "hops (about 31 on the alive bonus alone, above our hopper-medium behaviour "
+                 "policy's 25, which falls in 91% of its episodes)."),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
                   Claim("IQL at least matches BC on medium-replay",
