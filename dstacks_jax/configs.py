@@ -323,6 +323,21 @@ def validate_train(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
+def check_target_return(name: str, target_return: float, from_data: bool,
+                        quantile: float) -> None:
+    """ConfigError for an inconsistent target-return setting of `name` (e.g. "eval", a
+    method's config): a constant target beside the data rule, which would be ignored, or a
+    quantile outside [0, 1]."""
+    if from_data and target_return != 0.0:
+        raise ConfigError(
+            f"{name}.target_return={target_return} with {name}.target_return_from_data=True: "
+            f"the target would be taken from the data and this value ignored; set "
+            f"{name}.target_return_from_data=False to use it")
+    if not 0.0 <= quantile <= 1.0:
+        raise ConfigError(f"{name}.target_return_quantile must lie in [0, 1] (1 = the best start "
+                          f"return of the data), got {quantile}")
+
+
 def _check_choice(field: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ConfigError(f"{field}={value!r} is not one of {list(choices)}")

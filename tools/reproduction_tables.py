@@ -435,6 +435,32 @@ def table_cells(table: Table, runs_dir: str) -> dict:
     return cells
 
 
+def _cell_statistics(caption: str, datasets: Sequence[str], columns: Sequence[Column],
+                     cells: dict, entry: Callable[[dict], str | None]) -> list[str]:
+    """Markdown lines of a second table beside the scores: `caption`, then per dataset and
+    column `entry(cell)` ("n/a" for a missing cell or an entry of None)."""
+    lines = [caption, "", "| dataset | " + " | ".join(c.label for c in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for d in datasets:
+        entries = [cells.get((d, c.key)) for c in columns]
+        entries = [(entry(cell) if cell is not None else None) or "n/a" for cell in entries]
+        lines.append(f"| {d} | " + " | ".join(entries) + " |")
+    return lines + [""]
+
+
+def _goal_reaching_entry(cell: dict) -> str | None:
+    if cell["arrived_fraction"] is None:
+        return None
+    left = cell["left_fraction"]
+    return f"{cell['arrived_fraction']:.0%} / " + ("n/a" if left is None else f"{left:.0%}")
+
+
+def _episodes_entry(cell: dict) -> str | None:
+    if cell.get("full_length_fraction") is None:
+        return None
+    return f"{cell['full_length_fraction']:.0%} / {cell['return_per_step']:.2f}"
+
+
 def render(table: Table, cells: dict) -> tuple[str, dict]:
     """(markdown, JSON record) of one table."""
     datasets = [d for d in table.datasets if any((d, c.key) in cells for c in table.columns)]
@@ -465,40 +491,17 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
                          + " |")
         lines.append("")
         if any(r["left_fraction"] is not None for r in rows):
-            lines += ["Goal reaching (Maze2D; mean across seeds): episodes that reached the goal "
-                      "/ of those, episodes that left its radius again (the detour).", "",
-                      "| dataset | " + " | ".join(c.label for c in columns) + " |",
-                      "|---|" + "---|" * len(columns)]
-            for d in datasets:
-                entries = []
-                for c in columns:
-                    cell = cells.get((d, c.key))
-                    if cell is None or cell["arrived_fraction"] is None:
-                        entries.append("n/a")
-                    else:
-                        left = cell["left_fraction"]
-                        entries.append(f"{cell['arrived_fraction']:.0%} / "
-                                       + ("n/a" if left is None else f"{left:.0%}"))
-                lines.append(f"| {d} | " + " | ".join(entries) + " |")
-            lines.append("")
-    if any(r.get("full_length_fraction") is not None for r in rows):
-        lines += ["Episodes (locomotion; mean across seeds): the share that lasted all 1,000 "
-                  "steps without falling / the mean return per step. Hopper's alive bonus alone "
-                  "gives about 1 a step: a hopper that stands still lasts 1,000 steps at about 1 "
-                  "(a normalised score near 31) without moving forward.", "",
-                  "| dataset | " + " | ".join(c.label for c in columns) + " |",
-                  "|---|" + "---|" * len(columns)]
-        for d in datasets:
-            entries = []
-            for c in columns:
-                cell = cells.get((d, c.key))
-                if cell is None or cell.get("full_length_fraction") is None:
-                    entries.append("n/a")
-                else:
-                    entries.append(f"{cell['full_length_fraction']:.0%} / "
-                                   f"{cell['return_per_step']:.2f}")
-            lines.append(f"| {d} | " + " | ".join(entries) + " |")
-        lines.append("")
+            lines += _cell_statistics(
+                "Goal reaching (Maze2D; mean across seeds): episodes that reached the goal / of "
+                "those, episodes that left its radius again (the detour).",
+                datasets, columns, cells, _goal_reaching_entry)
+        if any(r.get("full_length_fraction") is not None for r in rows):
+            lines += _cell_statistics(
+                "Episodes (locomotion; mean across seeds): the share that lasted all 1,000 steps "
+                "without falling / the mean return per step. Hopper's alive bonus alone gives "
+                "about 1 a step: a hopper that stands still lasts 1,000 steps at about 1 (a "
+                "normalised score near 31) without moving forward.",
+                datasets, columns, cells, _episodes_entry)
     lines += ["## The paper's claims at this budget", ""]
     lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
     if checks:

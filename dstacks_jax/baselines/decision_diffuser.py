@@ -41,7 +41,8 @@ from dstacks_jax.baselines.diffusion_common import (ModulesState, check_choice, 
 from dstacks_jax.baselines.method import MethodData, MethodSpec, OfflineMethod, register
 from dstacks_jax.baselines.recipes import register_recipe
 from dstacks_jax.configs import (ConfigError, DiffusionConfig, MLPConfig, ModuleConfig,
-                                 OptimizerConfig, StackConfig, UnetConfig)
+                                 OptimizerConfig, StackConfig, UnetConfig,
+                                 check_target_return)
 from dstacks_jax.data.windows import start_return
 from dstacks_jax.envs.evaluate import Policy
 from dstacks_jax.modules.action import make_action_mlp
@@ -147,14 +148,8 @@ def validate_dd_config(cfg: DecisionDiffuserConfig) -> DecisionDiffuserConfig:
         raise ConfigError(f"DecisionDiffuserConfig.horizon must be an int >= 2 (the action "
                           f"needs the planned next observation) or 0 (by Maze2D layout), got "
                           f"{cfg.horizon!r}")
-    if cfg.target_return_from_data and cfg.target_return != 0.0:
-        raise ConfigError(f"DecisionDiffuserConfig.target_return={cfg.target_return} with "
-                          f"target_return_from_data=True: the target would be taken from the "
-                          f"data and this value ignored; set target_return_from_data=False to "
-                          f"use it")
-    if not 0.0 <= cfg.target_return_quantile <= 1.0:
-        raise ConfigError(f"DecisionDiffuserConfig.target_return_quantile must lie in [0, 1], "
-                          f"got {cfg.target_return_quantile}")
+    check_target_return("DecisionDiffuserConfig", cfg.target_return,
+                        cfg.target_return_from_data, cfg.target_return_quantile)
     d = cfg.diffusion
     check_choice(cfg, "diffusion.sampler", d.sampler, ("ddpm", "ddim"))
     check_choice(cfg, "inverse_dynamics.activation", cfg.inverse_dynamics.activation, ACTIVATIONS)

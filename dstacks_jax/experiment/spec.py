@@ -14,8 +14,8 @@ import os
 import types
 from typing import Any
 
-from dstacks_jax.configs import (ConfigError, ExperimentConfig, StackConfig, from_dict,
-                                 validate_stack)
+from dstacks_jax.configs import (ConfigError, ExperimentConfig, StackConfig,
+                                 check_target_return, from_dict, validate_stack)
 from dstacks_jax.data.episodes import Episodes
 
 _DERIVED_STACK_FIELDS = ("obs_dim", "act_dim", "goal_dim")
@@ -47,14 +47,9 @@ def parse_experiment(config: Any) -> tuple[ExperimentConfig, dict]:
     if derived:
         raise ConfigError(f"stack.{derived[0]} is taken from the dataset; remove it from the config")
     experiment = from_dict(ExperimentConfig, values)
-    if experiment.eval.target_return_from_data and experiment.eval.target_return != 0.0:
-        raise ConfigError(
-            f"eval.target_return={experiment.eval.target_return} with "
-            f"eval.target_return_from_data=True: the target would be taken from the data and "
-            f"this value ignored; set eval.target_return_from_data=False to use it")
-    if not 0.0 <= experiment.eval.target_return_quantile <= 1.0:
-        raise ConfigError(f"eval.target_return_quantile must lie in [0, 1] (1 = the best start "
-                          f"return of the data), got {experiment.eval.target_return_quantile}")
+    ecfg = experiment.eval
+    check_target_return("eval", ecfg.target_return, ecfg.target_return_from_data,
+                        ecfg.target_return_quantile)
     # Check the stack keys now (with placeholder sizes) so a typo fails before any data work.
     from_dict(StackConfig, {**stack_fields, "obs_dim": 1, "act_dim": 1, "goal_dim": 1}, "stack")
     return experiment, stack_fields
