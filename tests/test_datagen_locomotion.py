@@ -411,3 +411,33 @@ def test_dataset_summary_counts_episodes_returns_and_flags(tmp_path):
     write_minari(tmp_path / "minari", episodes, metadata={})
     folder = summary.summarize_dataset(str(tmp_path / "minari"), env_name="hopper")
     assert (folder["steps"], folder["episodes"], folder["sha256"]) == (5, 2, None)
+
+
+def test_a_generated_file_does_not_depend_on_where_the_checkout_lies(tmp_path, monkeypatch):
+    """The same generation from the committed policies in two checkouts writes the same bytes:
+    the file records the policy folder by its place in the project, not by absolute path."""
+    import hashlib
+    import shutil
+
+    from dstacks_jax.data.hdf5 import write_d4rl_hdf5
+    from dstacks_jax.datagen import locomotion_settings
+
+    cfg = LocomotionGenConfig(env_name="hopper", kind="medium", num_steps=40, num_envs=2,
+                              chunk_steps=20, max_episode_steps=20)
+    here = generate_locomotion(cfg)
+    other_checkout = tmp_path / "elsewhere"
+    shutil.copytree(locomotion_settings.default_policy_dir("hopper"),
+                    other_checkout / "results" / "behaviour" / "hopper")
+    monkeypatch.setattr(locomotion_settings, "repo_root", lambda: str(other_checkout))
+    monkeypatch.setattr("dstacks_jax.datagen.locomotion.repo_root", lambda: str(other_checkout),
+                        raising=False)
+    assert cfg.resolved_policy_dir.startswith(str(other_checkout))
+    there = generate_locomotion(cfg)
+    assert here.metadata["policy_dir"] == there.metadata["policy_dir"] == os.path.join(
+        "results", "behaviour", "hopper")
+    digests = []
+    for name, episodes in (("here", here), ("there", there)):
+        path = tmp_path / f"{name}.hdf5"
+        write_d4rl_hdf5(path, episodes)
+        digests.append(hashlib.sha256(path.read_bytes()).hexdigest())
+    assert digests[0] == digests[1]

@@ -44,6 +44,7 @@ from dstacks_jax.datagen.locomotion_settings import (
     LOCOMOTION_DEFAULT_STEPS,
     LocomotionGenConfig,
     as_locomotion_config,
+    repo_root,
 )
 from dstacks_jax.envs import make
 from dstacks_jax.envs.scores import normalized_score
@@ -263,7 +264,7 @@ def generate_locomotion(config: LocomotionGenConfig | Mapping | Any,
         "env_name": cfg.env_name, "dataset": cfg.dataset_name, "kind": kind,
         "generator": "dstacks_jax.datagen.locomotion (behaviour-policy rollouts)",
         "generator_config": cfg.to_dict(), "seed": cfg.seed, "physics": cfg.physics,
-        "policy_dir": policy_dir, "library_versions": _library_versions(),
+        "policy_dir": _recorded_policy_dir(cfg), "library_versions": _library_versions(),
         "terminals_note": "terminals: env termination; timeouts: 1000-step limit or a cut "
                           "stream (time limit wins on the same step)",
         **meta, "dataset_stats": stats,
@@ -277,6 +278,15 @@ def _complete_ends(flat: Mapping[str, np.ndarray], ends: np.ndarray, limit: int)
     """Which episode ends are real (terminal, or a time limit after `limit` steps)."""
     starts = np.concatenate([[0], ends[:-1] + 1])
     return flat["terminal"][ends] | ((ends - starts + 1) >= limit)
+
+
+def _recorded_policy_dir(cfg: LocomotionGenConfig) -> str:
+    """The policy folder as the file records it: the committed policies by their place in the
+    project, not by this checkout's absolute path, so that the same generation in two checkouts
+    writes the same bytes (the policies themselves are identified by their sha256)."""
+    if cfg.policy_dir:
+        return cfg.policy_dir
+    return os.path.relpath(cfg.resolved_policy_dir, repo_root())
 
 
 def _policy_rollouts(cfg: LocomotionGenConfig, info: Mapping, policy_dir: str,
