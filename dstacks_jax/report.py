@@ -35,6 +35,7 @@ import numpy as np
 
 CONFIG_FILE = "config.json"
 EVAL_FILE = "eval.json"
+DATA_FILE = "data.json"  # the dataset file a run trained on (name, sha256, size), by the CLI
 TABLE_ORDER = ("maze2d", "compositional", "locomotion-mdp", "locomotion-pomdp")
 
 
@@ -95,7 +96,22 @@ def load_run(directory: str) -> dict:
             "versions": evaluation.get("versions"),
             "left_fraction": evaluation.get("goal_reaching", {}).get("left_fraction"),
             "arrived_fraction": evaluation.get("goal_reaching", {}).get("arrived_fraction"),
+            "data_file": training_data(directory),
             **episode_lengths(config, evaluation)}
+
+
+def training_data(directory: str) -> str | None:
+    """The dataset file a run trained on, as "<sha256 prefix> (<N> episodes)" from its
+    data.json, or None for a run without one. Two files of one dataset name can differ (a
+    locomotion dataset regenerated on another CPU), so a table says which file each cell used."""
+    path = os.path.join(directory, DATA_FILE)
+    if not os.path.exists(path):
+        return None
+    record = _read_json(path)
+    for key in ("sha256", "episodes"):
+        if key not in record:
+            raise ReportError(f"{path} has no {key!r}")
+    return f"{record['sha256'][:12]} ({record['episodes']:,} episodes)"
 
 
 LOCOMOTION_EPISODE_LENGTH = 1000  # D4RL's hopper / walker2d / halfcheetah time limit
@@ -232,6 +248,7 @@ def group_runs(runs: Iterable[dict]) -> list[dict]:
             "full_length_fraction": _mean_or_none([r.get("full_length_fraction")
                                                    for r in members]),
             "return_per_step": _mean_or_none([r.get("return_per_step") for r in members]),
+            "data_files": sorted({r["data_file"] or "not recorded" for r in members}),
             "dirs": [r["dir"] for r in members]})
     order = {t: i for i, t in enumerate(TABLE_ORDER)}
     rows.sort(key=lambda r: (order.get(r["table"], len(order)), r["table"], r["dataset"],

@@ -153,3 +153,28 @@ def test_behaviour_score_reads_the_committed_dataset_summary():
         pytest.skip("no committed hopper-medium summary")
     assert 0.0 < score < 100.0
     assert rt.behaviour_score("no-such-dataset") is None
+
+
+def _record_data(runs: str, key: str, seed: int, sha256: str, episodes: int) -> None:
+    path = os.path.join(runs, "maze2d", "maze2d-umaze", key, f"seed_{seed}", "data.json")
+    with open(path, "w") as f:
+        json.dump({"sha256": sha256, "episodes": episodes, "steps": 1000}, f)
+
+
+def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "bc": ([60.0, 62.0, 64.0], 0.2)})
+    for seed in range(3):
+        _record_data(runs, "stack", seed, "a" * 64, 100)
+    table = rt.TABLES[0]
+    text, _ = rt.render(table, rt.table_cells(table, runs))
+    assert "| maze2d-umaze | aaaaaaaaaaaa (100 episodes) | not recorded |" in text
+    assert "different files" not in text
+    for seed in range(3):
+        _record_data(runs, "bc", seed, "b" * 64, 101)
+    text, _ = rt.render(table, rt.table_cells(table, runs))
+    assert "maze2d-umaze: its cells trained on 2 different files" in text
+    _record_data(runs, "bc", 0, "a" * 64, 100)  # one cell whose seeds used different files
+    cells = rt.table_cells(table, runs)
+    assert cells[("maze2d-umaze", "bc")]["data_files"] == ["aaaaaaaaaaaa (100 episodes)",
+                                                           "bbbbbbbbbbbb (101 episodes)"]

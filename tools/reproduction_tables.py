@@ -461,6 +461,20 @@ def _episodes_entry(cell: dict) -> str | None:
     return f"{cell['full_length_fraction']:.0%} / {cell['return_per_step']:.2f}"
 
 
+def _mixed_data_lines(datasets: Sequence[str], columns: Sequence[Column], cells: dict
+                      ) -> list[str]:
+    """A warning per dataset whose cells trained on more than one recorded file."""
+    lines = []
+    for d in datasets:
+        files = {f for c in columns if (d, c.key) in cells
+                 for f in cells[(d, c.key)]["data_files"] if f != "not recorded"}
+        if len(files) > 1:
+            lines.append(f"- **{d}: its cells trained on {len(files)} different files** "
+                         f"({'; '.join(sorted(files))}); its columns compare policies trained "
+                         f"on different data.")
+    return lines + [""] if lines else []
+
+
 def render(table: Table, cells: dict) -> tuple[str, dict]:
     """(markdown, JSON record) of one table."""
     datasets = [d for d in table.datasets if any((d, c.key) in cells for c in table.columns)]
@@ -502,6 +516,11 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
                 "about 1 a step: a hopper that stands still lasts 1,000 steps at about 1 (a "
                 "normalised score near 31) without moving forward.",
                 datasets, columns, cells, _episodes_entry)
+        lines += _cell_statistics(
+            "Training data: the dataset file of each cell (sha256 prefix and episodes, from each "
+            "run's data.json; runs collected before runs recorded it show \"not recorded\").",
+            datasets, columns, cells, lambda cell: "; ".join(cell["data_files"]))
+        lines += _mixed_data_lines(datasets, columns, cells)
     lines += ["## The paper's claims at this budget", ""]
     lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
     if checks:
