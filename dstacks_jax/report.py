@@ -100,9 +100,9 @@ def load_run(directory: str) -> dict:
             **episode_lengths(config, evaluation)}
 
 
-def training_data(directory: str) -> str | None:
-    """The dataset file a run trained on, as "<sha256 prefix> (<N> episodes)" from its
-    data.json, or None for a run without one. Two files of one dataset name can differ (a
+def training_data(directory: str) -> dict | None:
+    """The dataset file a run trained on, {"sha256": its first 12 hex digits, "episodes": N},
+    from its data.json; None for a run without one. Two files of one dataset name can differ (a
     locomotion dataset regenerated on another CPU), so a table says which file each cell used."""
     path = os.path.join(directory, DATA_FILE)
     if not os.path.exists(path):
@@ -111,7 +111,7 @@ def training_data(directory: str) -> str | None:
     for key in ("sha256", "episodes"):
         if key not in record:
             raise ReportError(f"{path} has no {key!r}")
-    return f"{record['sha256'][:12]} ({record['episodes']:,} episodes)"
+    return {"sha256": record["sha256"][:12], "episodes": int(record["episodes"])}
 
 
 LOCOMOTION_EPISODE_LENGTH = 1000  # D4RL's hopper / walker2d / halfcheetah time limit
@@ -248,7 +248,8 @@ def group_runs(runs: Iterable[dict]) -> list[dict]:
             "full_length_fraction": _mean_or_none([r.get("full_length_fraction")
                                                    for r in members]),
             "return_per_step": _mean_or_none([r.get("return_per_step") for r in members]),
-            "data_files": sorted({r["data_file"] or "not recorded" for r in members}),
+            "data_files": _distinct([r["data_file"] for r in members if r["data_file"]]),
+            "data_unrecorded": sum(r["data_file"] is None for r in members),
             "dirs": [r["dir"] for r in members]})
     order = {t: i for i, t in enumerate(TABLE_ORDER)}
     rows.sort(key=lambda r: (order.get(r["table"], len(order)), r["table"], r["dataset"],

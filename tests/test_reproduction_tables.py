@@ -173,8 +173,13 @@ def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp
     for seed in range(3):
         _record_data(runs, "bc", seed, "b" * 64, 101)
     text, _ = rt.render(table, rt.table_cells(table, runs))
-    assert "maze2d-umaze: its cells trained on 2 different files" in text
+    assert "maze2d-umaze: its cells trained on different data" in text
+    for seed in range(3):
+        _record_data(runs, "bc", seed, "b" * 64, 100)  # same episodes, other bytes
+    text, _ = rt.render(table, rt.table_cells(table, runs))
+    assert "different data" not in text and "2 files with the same number of episodes" in text
     _record_data(runs, "bc", 0, "a" * 64, 100)  # one cell whose seeds used different files
-    cells = rt.table_cells(table, runs)
-    assert cells[("maze2d-umaze", "bc")]["data_files"] == ["aaaaaaaaaaaa (100 episodes)",
-                                                           "bbbbbbbbbbbb (101 episodes)"]
+    os.remove(os.path.join(runs, "maze2d", "maze2d-umaze", "bc", "seed_2", "data.json"))
+    text, _ = rt.render(table, rt.table_cells(table, runs))
+    assert ("| maze2d-umaze | aaaaaaaaaaaa (100 episodes) | aaaaaaaaaaaa (100 episodes); "
+            "bbbbbbbbbbbb (100 episodes); 1 seed(s) not recorded |") in text

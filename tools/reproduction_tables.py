@@ -288,6 +288,16 @@ _LOCO_NAMES = {c.key: c.label for c in LOCOMOTION_COLUMNS}
 _LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")
                              for d in ("medium", "medium-replay", "medium-expert"))
 
+_DATASET_NOTE = (
+    "On datasets: each machine trains on the files it generated from the committed behaviour "
+    "policies. A locomotion dataset generated on another CPU holds slightly different episodes "
+    "(docs/datasets.md), which is why the training-data table shows each cell's file. "
+    "results/reproduction/datasets/ summarises them: <dataset>.json the 2-core CPU machine's "
+    "file, <dataset>.<sha256 prefix>.json the GPU machine's (its halfcheetah-medium agrees with "
+    "the CPU's in every statistic; its hopper-medium has 2,282 episodes to 2,294). A GPU-machine "
+    "file with no summary of its own holds the same number of episodes as the summarised one of "
+    "that machine; its bytes differ in the policy folder it recorded, an absolute path then.")
+
 TABLES = (
     Table("maze2d", "Maze2D, single goal (the paper's Table 1)",
           "budget=cpu of experiments/maze2d.py for every method: the same generated dataset, the "
@@ -341,7 +351,8 @@ TABLES = (
                  "Read a score with the episodes table: a cell near 1.0 per step with most "
                  "episodes at the full 1,000 steps is a hopper that mostly stands rather than "
                  "hops (about 31 on the alive bonus alone, above our hopper-medium behaviour "
-                 "policy's 25, which falls in 91% of its episodes)."),
+                 "policy's 25, which falls in 91% of its episodes).",
+                 _DATASET_NOTE),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
                   Claim("IQL at least matches BC on medium-replay",
@@ -356,7 +367,7 @@ TABLES = (
            Claim("Decision Stacks is best on the POMDP average",
                  best_average("stack", [c.key for c in LOCOMOTION_COLUMNS
                                         if not c.key.startswith("stack")], _LOCO_NAMES))),
-          arg=lambda dataset: f"{dataset},pomdp=true"),
+          arg=lambda dataset: f"{dataset},pomdp=true", notes=(_DATASET_NOTE,)),
 )
 
 
@@ -461,17 +472,35 @@ def _episodes_entry(cell: dict) -> str | None:
     return f"{cell['full_length_fraction']:.0%} / {cell['return_per_step']:.2f}"
 
 
+def _data_file(record: dict) -> str:
+    return f"{record['sha256']} ({record['episodes']:,} episodes)"
+
+
+def _data_entry(cell: dict) -> str:
+    entries = [_data_file(f) for f in cell["data_files"]]
+    if cell["data_unrecorded"]:
+        entries.append("not recorded" if not entries else
+                       f"{cell['data_unrecorded']} seed(s) not recorded")
+    return "; ".join(entries)
+
+
 def _mixed_data_lines(datasets: Sequence[str], columns: Sequence[Column], cells: dict
                       ) -> list[str]:
-    """A warning per dataset whose cells trained on more than one recorded file."""
+    """Per dataset whose cells trained on more than one recorded file: a warning when the files
+    hold different numbers of episodes (different data), a note when only their bytes differ."""
     lines = []
     for d in datasets:
-        files = {f for c in columns if (d, c.key) in cells
-                 for f in cells[(d, c.key)]["data_files"] if f != "not recorded"}
-        if len(files) > 1:
-            lines.append(f"- **{d}: its cells trained on {len(files)} different files** "
-                         f"({'; '.join(sorted(files))}); its columns compare policies trained "
-                         f"on different data.")
+        files = {(f["sha256"], f["episodes"]) for c in columns if (d, c.key) in cells
+                 for f in cells[(d, c.key)]["data_files"]}
+        if len(files) < 2:
+            continue
+        names = "; ".join(_data_file({"sha256": s, "episodes": e}) for s, e in sorted(files))
+        if len({e for _, e in files}) > 1:
+            lines.append(f"- **{d}: its cells trained on different data** ({names}): its "
+                         f"columns compare policies trained on files of different episodes.")
+        else:
+            lines.append(f"- {d}: its cells trained on {len(files)} files with the same number "
+                         f"of episodes whose bytes differ ({names}); see the note on datasets.")
     return lines + [""] if lines else []
 
 
@@ -519,7 +548,7 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
         lines += _cell_statistics(
             "Training data: the dataset file of each cell (sha256 prefix and episodes, from each "
             "run's data.json; runs collected before runs recorded it show \"not recorded\").",
-            datasets, columns, cells, lambda cell: "; ".join(cell["data_files"]))
+            datasets, columns, cells, _data_entry)
         lines += _mixed_data_lines(datasets, columns, cells)
     lines += ["## The paper's claims at this budget", ""]
     lines += [f"- **{status}**: {text}. {why}." for text, status, why in claims]
