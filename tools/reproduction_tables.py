@@ -294,9 +294,11 @@ _DATASET_NOTE = (
     "(docs/datasets.md), which is why the training-data table shows each cell's file. "
     "results/reproduction/datasets/ summarises them: <dataset>.json the 2-core CPU machine's "
     "file, <dataset>.<sha256 prefix>.json the GPU machine's (its halfcheetah-medium agrees with "
-    "the CPU's in every statistic; its hopper-medium has 2,282 episodes to 2,294). A GPU-machine "
-    "file with no summary of its own holds the same number of episodes as the summarised one of "
-    "that machine; its bytes differ in the policy folder it recorded, an absolute path then.")
+    "the CPU's in every statistic; its hopper-medium has 2,282 episodes to 2,294). A file with no "
+    "summary of its own differs from the summarised one of its machine only in the policy folder "
+    "it recorded (an absolute path in files written before that was made relative): the CPU "
+    "machine's regenerated walker2d-medium and halfcheetah-medium agree with their summaries in "
+    "every statistic, the GPU machine's unsummarised files in their episode counts.")
 
 TABLES = (
     Table("maze2d", "Maze2D, single goal (the paper's Table 1)",
@@ -352,6 +354,13 @@ TABLES = (
                  "episodes at the full 1,000 steps is a hopper that mostly stands rather than "
                  "hops (about 31 on the alive bonus alone, above our hopper-medium behaviour "
                  "policy's 25, which falls in 91% of its episodes).",
+                 "DS fails on walker2d-medium and halfcheetah-medium at this budget. Its walker2d "
+                 "episodes fall after about 90 steps while moving backward (return per step "
+                 "below 0), and its halfcheetah barely moves. Both happen although the losses at "
+                 "step 3,000 are close to hopper's (metrics.jsonl). Evaluating the walker2d "
+                 "seed-0 checkpoint with guidance weight 1.0 or temperature 0.5 did not change "
+                 "this (results/reproduction/diagnostics/walker2d-medium-stack-seed0/). The "
+                 "cause is not known yet.",
                  _DATASET_NOTE),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
