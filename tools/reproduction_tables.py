@@ -357,10 +357,12 @@ TABLES = (
                  "DS fails on walker2d-medium and halfcheetah-medium at this budget. Its walker2d "
                  "episodes fall after about 90 steps while moving backward (return per step "
                  "below 0), and its halfcheetah barely moves. Both happen although the losses at "
-                 "step 3,000 are close to hopper's (metrics.jsonl). Evaluating the walker2d "
-                 "seed-0 checkpoint with guidance weight 1.0 or temperature 0.5 did not change "
-                 "this (results/reproduction/diagnostics/walker2d-medium-stack-seed0/). The "
-                 "cause is not known yet.",
+                 "step 3,000 are close to hopper's (metrics.jsonl). Other planner settings on "
+                 "the seed-0 checkpoints (guidance weight, temperature, no warm start) did not "
+                 "change this. On dataset states the walker2d plans move half as far per step "
+                 "as the data, and their first step misses the real next observation by more "
+                 "than a data step: the observation module looks undertrained at this budget "
+                 "(results/reproduction/diagnostics/).",
                  _DATASET_NOTE),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),

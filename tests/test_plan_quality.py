@@ -1,0 +1,47 @@
+"""tools/plan_quality.py: the plan and action statistics of a stack on its dataset's states."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from dstacks_jax.stack import DecisionStack
+from dstacks_jax.testing import synthetic_episodes, tiny_dataset, tiny_stack_config
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "tools"))
+import plan_quality as pq  # noqa: E402
+
+
+def test_statistics_compare_the_plan_and_actions_with_the_data():
+    cfg = tiny_stack_config()
+    episodes = synthetic_episodes(obs_dim=cfg.obs_dim, act_dim=cfg.act_dim)
+    dataset = tiny_dataset(cfg, episodes)
+    stack = DecisionStack(cfg, dataset.normalizers)
+    params = stack.init_params(jax.random.PRNGKey(0))
+    record = pq.plan_quality(stack, params, episodes, 0.5, num_states=5, seed=1)
+    assert record["states"] == 5
+    for key in ("plan_step", "data_step", "first_step_error", "action_error",
+                "mean_action_error"):
+        assert np.isfinite(record[key]) and record[key] >= 0.0
+    # The data's step size and the mean-action error depend on the data alone: recompute them.
+    ends = episodes.episode_starts + episodes.episode_lengths
+    rows = np.concatenate([np.arange(s, e - cfg.obs_horizon)
+                           for s, e in zip(episodes.episode_starts, ends)])
+    rows = np.random.default_rng(1).choice(rows, 5, replace=False)
+    expected = np.abs(episodes.actions[rows] - episodes.actions.mean(0)).mean()
+    np.testing.assert_allclose(record["mean_action_error"], expected, rtol=1e-6)
+    real = np.asarray(stack.normalizers.observations.normalize(
+        episodes.observations[rows[0]:rows[0] + cfg.context_history + 1]))
+    assert record["data_step"] > 0.0 and np.linalg.norm(np.diff(real, axis=0), axis=-1).mean() > 0
+
+
+def test_episodes_shorter_than_the_plan_are_an_error():
+    cfg = tiny_stack_config()
+    episodes = synthetic_episodes(obs_dim=cfg.obs_dim, act_dim=cfg.act_dim, length=cfg.obs_horizon)
+    stack = DecisionStack(cfg, tiny_dataset(cfg, episodes).normalizers)
+    with pytest.raises(ValueError, match="longer than the plan horizon"):
+        pq.plan_quality(stack, stack.init_params(jax.random.PRNGKey(0)), episodes, 0.5)
