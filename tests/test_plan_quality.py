@@ -25,7 +25,7 @@ def test_statistics_compare_the_plan_and_actions_with_the_data():
     record = pq.plan_quality(stack, params, episodes, 0.5, num_states=5, seed=1)
     assert record["states"] == 5
     for key in ("plan_step", "data_step", "first_step_error", "action_error",
-                "mean_action_error"):
+                "oracle_plan_action_error", "mean_action_error"):
         assert np.isfinite(record[key]) and record[key] >= 0.0
     # The data's step size and the mean-action error depend on the data alone: recompute them.
     ends = episodes.episode_starts + episodes.episode_lengths
@@ -45,3 +45,21 @@ def test_episodes_shorter_than_the_plan_are_an_error():
     stack = DecisionStack(cfg, tiny_dataset(cfg, episodes).normalizers)
     with pytest.raises(ValueError, match="longer than the plan horizon"):
         pq.plan_quality(stack, stack.init_params(jax.random.PRNGKey(0)), episodes, 0.5)
+
+
+def test_the_oracle_plan_replaces_the_observation_module_only():
+    cfg = tiny_stack_config()
+    episodes = synthetic_episodes(obs_dim=cfg.obs_dim, act_dim=cfg.act_dim)
+    stack = DecisionStack(cfg, tiny_dataset(cfg, episodes).normalizers)
+    params = stack.init_params(jax.random.PRNGKey(0))
+    plan = jax.numpy.full((cfg.obs_horizon, cfg.obs_dim), 0.25)
+    oracle = pq._with_plan(stack, plan)
+    goal = jax.numpy.asarray([0.5])
+    state = oracle.init_state(params, episodes.observations[0], goal, jax.random.PRNGKey(1))
+    _, state = oracle.act(params, state, episodes.observations[0], goal, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(np.asarray(state.plan), np.asarray(plan))
+    assert stack._observation_plan != oracle._observation_plan  # the original is untouched
+    _, own = stack.act(params, stack.init_state(params, episodes.observations[0], goal,
+                                                jax.random.PRNGKey(1)),
+                       episodes.observations[0], goal, jax.random.PRNGKey(2))
+    assert not np.allclose(np.asarray(own.plan), np.asarray(plan))

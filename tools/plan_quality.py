@@ -14,7 +14,10 @@ observation normaliser's units:
 - first_step_error: the distance between the planned and the real next observation;
 - action_error: the mean absolute difference between the stack's first action and the dataset's
   action at that state (env units), against mean_action_error, that of always taking the
-  dataset's mean action. An action module that is not better than the mean ignores its inputs.
+  dataset's mean action. An action module that is not better than the mean ignores its inputs;
+- oracle_plan_action_error: the same with the observation module's plan replaced by the
+  episode's real observations (the reward and action modules still run). Far below
+  action_error, it says the plans, not the action module, lose the actions.
 
 The checkpoint is the work dir's latest (EMA weights, as evaluation uses).
 """
@@ -22,6 +25,7 @@ The checkpoint is the work dir's latest (EMA weights, as evaluation uses).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -48,14 +52,21 @@ def plan_quality(stack, params: dict, episodes, target_return: float | None,
     if goal is None:
         raise ValueError("plan_quality needs a return-conditioned stack (goal_kind 'return')")
     normalize = stack.normalizers.observations.normalize
-    first_plan = jax.jit(lambda o, k: stack.act(
-        params, stack.init_state(params, o, goal, k), o, goal, jax.random.fold_in(k, 1), 0.0))
-    plan_step, data_step, first_error, action_error = [], [], [], []
+
+    def first_step(planner, observation, key):
+        state = planner.init_state(params, observation, goal, key)
+        return planner.act(params, state, observation, goal, jax.random.fold_in(key, 1), 0.0)
+
+    first_plan = jax.jit(lambda o, k: first_step(stack, o, k))
+    oracle_action = jax.jit(lambda o, k, real: first_step(_with_plan(stack, real), o, k)[0])
+    plan_step, data_step, first_error, action_error, oracle_error = [], [], [], [], []
     for i, row in enumerate(rows):
         observation = jnp.asarray(episodes.observations[row])
         action, state = first_plan(observation, jax.random.PRNGKey(i))
         plan = np.asarray(state.plan)
         real = np.asarray(normalize(jnp.asarray(episodes.observations[row:row + horizon])))
+        oracle = oracle_action(observation, jax.random.PRNGKey(i), jnp.asarray(real))
+        oracle_error.append(float(np.abs(np.asarray(oracle) - episodes.actions[row]).mean()))
         plan_step.append(np.linalg.norm(np.diff(plan[:history + 1], axis=0), axis=-1).mean())
         data_step.append(np.linalg.norm(np.diff(real[:history + 1], axis=0), axis=-1).mean())
         first_error.append(float(np.linalg.norm(plan[1] - real[1])))
@@ -66,7 +77,16 @@ def plan_quality(stack, params: dict, episodes, target_return: float | None,
             "plan_step": float(np.mean(plan_step)), "data_step": float(np.mean(data_step)),
             "first_step_error": float(np.mean(first_error)),
             "action_error": float(np.mean(action_error)),
+            "oracle_plan_action_error": float(np.mean(oracle_error)),
             "mean_action_error": float(mean_action_error)}
+
+
+def _with_plan(stack, plan: jax.Array):
+    """A shallow copy of `stack` whose observation module "plans" `plan` ([H, obs_dim],
+    normalised): every other module and the planner's bookkeeping are the stack's own."""
+    oracle = copy.copy(stack)
+    oracle._observation_plan = lambda *args, **kwargs: plan  # instance attribute wins
+    return oracle
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -361,7 +361,9 @@ TABLES = (
                  "the seed-0 checkpoints (guidance weight, temperature, no warm start) did not "
                  "change this. On dataset states the walker2d plans move half as far per step "
                  "as the data, and their first step misses the real next observation by more "
-                 "than a data step: the observation module looks undertrained at this budget "
+                 "than a data step; given the real observations as its plan, the action "
+                 "module's error falls from 0.36 to 0.11 on halfcheetah (0.25 on walker2d). The "
+                 "observation module is the weak module at this budget "
                  "(results/reproduction/diagnostics/).",
                  _DATASET_NOTE),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
