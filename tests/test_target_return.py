@@ -3,6 +3,7 @@ with, resolved for the stack's evaluation and for Decision Diffuser, recorded wh
 
 import dataclasses
 import json
+import os
 import types
 
 import numpy as np
@@ -65,6 +66,10 @@ def test_evaluation_resolves_the_target_from_the_experiments_data(tmp_path):
     assert resolved.eval.target_return == pytest.approx(expected)
     assert expected != 0.0 and expected < start_return(episodes, 0.97, 7.0)
     assert resolved.eval.num_episodes == experiment.eval.num_episodes
+    # Episodes the caller has loaded already are used as they are, without reading the file.
+    os.remove(path)
+    given = with_resolved_target(experiment, _stack("return"), episodes)
+    assert given.eval.target_return == pytest.approx(expected)
     # Goal-reaching stacks and explicit targets are left alone.
     assert with_resolved_target(experiment, _stack("hindsight")) is experiment
     explicit = dataclasses.replace(experiment, eval=EvalConfig(target_return=0.3))

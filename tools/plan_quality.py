@@ -39,6 +39,8 @@ def plan_quality(stack, params: dict, episodes, target_return: float | None,
                  num_states: int = 32, seed: int = 0) -> dict:
     """The statistics of the module docstring for `stack` with `params` on `episodes`."""
     cfg = stack.config
+    if cfg.goal_kind != "return":
+        raise ValueError("plan_quality needs a return-conditioned stack (goal_kind 'return')")
     horizon, history = cfg.obs_horizon, max(cfg.context_history, 1)
     # A state qualifies when its episode continues for a whole plan horizon after it.
     ends = episodes.episode_starts + episodes.episode_lengths
@@ -48,9 +50,7 @@ def plan_quality(stack, params: dict, episodes, target_return: float | None,
         raise ValueError(f"no episode is longer than the plan horizon {horizon}")
     rows = np.concatenate(spans)
     rows = np.random.default_rng(seed).choice(rows, min(num_states, rows.size), replace=False)
-    goal = (jnp.asarray([target_return], jnp.float32) if cfg.goal_kind == "return" else None)
-    if goal is None:
-        raise ValueError("plan_quality needs a return-conditioned stack (goal_kind 'return')")
+    goal = jnp.asarray([target_return], jnp.float32)
     normalize = stack.normalizers.observations.normalize
 
     def first_step(planner, observation, key):
@@ -104,9 +104,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     experiment, _ = parse_experiment(load_experiment_config(args.config))
     stack, state, _, meta = load_checkpoint(os.path.join(args.workdir, "checkpoints"))
-    experiment = with_resolved_target(experiment, stack)
-    record = plan_quality(stack, stack_params(state, experiment.eval.use_ema),
-                          load_experiment_episodes(experiment.data),
+    episodes = load_experiment_episodes(experiment.data)
+    experiment = with_resolved_target(experiment, stack, episodes)
+    record = plan_quality(stack, stack_params(state, experiment.eval.use_ema), episodes,
                           experiment.eval.target_return, args.states, args.seed)
     record = {"command": " ".join(["python", "tools/plan_quality.py", *(argv or sys.argv[1:])]),
               "config": args.config, "step": meta["step"], "device": jax.devices()[0].device_kind,

@@ -49,12 +49,15 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     return report
 
 
-def with_resolved_target(experiment: ExperimentConfig, stack: DecisionStack
-                         ) -> ExperimentConfig:
+def with_resolved_target(experiment: ExperimentConfig, stack: DecisionStack,
+                         episodes=None) -> ExperimentConfig:
     """`experiment` with eval.target_return set from the dataset when eval.target_return_from_data
     asks for it (a return-conditioned stack only): the eval.target_return_quantile of the scaled
     returns-to-go the episodes of the experiment's data start with (`data.start_return`, the
-    data config's gamma and returns_scale). Otherwise `experiment` unchanged."""
+    data config's gamma and returns_scale). Otherwise `experiment` unchanged.
+
+    episodes: the experiment's episodes when the caller has loaded them already (else they are
+    loaded here)."""
     ecfg = experiment.eval
     if not ecfg.target_return_from_data or stack.config.goal_kind != "return":
         return experiment
@@ -62,8 +65,9 @@ def with_resolved_target(experiment: ExperimentConfig, stack: DecisionStack
     from dstacks_jax.experiment.datasets import load_experiment_episodes
 
     data = experiment.data
-    target = start_return(load_experiment_episodes(data), data.gamma, data.returns_scale,
-                          ecfg.target_return_quantile)
+    if episodes is None:
+        episodes = load_experiment_episodes(data)
+    target = start_return(episodes, data.gamma, data.returns_scale, ecfg.target_return_quantile)
     return dataclasses.replace(experiment, eval=dataclasses.replace(ecfg, target_return=target))
 
 
