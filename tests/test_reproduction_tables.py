@@ -93,6 +93,7 @@ def test_collect_copies_small_files_only(tmp_path):
         "config.json", "eval.json", "metrics.jsonl"]
     cell = json.loads((runs / "maze2d" / "maze2d-umaze" / "bc" / "cell.json").read_text())
     assert "experiments/baselines.py:bc,maze2d-umaze,budget=cpu" in cell["command"]
+    assert cell["devices"] == ["cpu"]  # where the run evaluated, from its eval.json
     # Collecting again leaves an unchanged cell alone; a changed run is copied again.
     assert rt.collect(str(work), str(runs)) == []
     (seed_dir / "metrics.jsonl").write_text("{}\n{}\n")
@@ -183,3 +184,24 @@ def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp
     text, _ = rt.render(table, rt.table_cells(table, runs))
     assert ("| maze2d-umaze | aaaaaaaaaaaa (100 episodes) | aaaaaaaaaaaa (100 episodes); "
             "bbbbbbbbbbbb (100 episodes); 1 seed(s) not recorded |") in text
+
+
+def test_the_ordering_ablation_compares_the_papers_order_with_rewards_first():
+    table = next(t for t in rt.TABLES if t.name == "locomotion-mdp")
+    assert "ordering=rsa" in next(c for c in table.columns if c.key == "stack_rsa").command
+    claim = next(c for c in table.claims if c.text.startswith("ordering S, R, A"))
+    assert claim.check({("hopper-medium", "stack"): _cell(20.0)})[0] == "not run"
+    cells = {("hopper-medium", "stack"): _cell(20.0), ("hopper-medium", "stack_rsa"): _cell(25.0)}
+    assert claim.check(cells)[0] == "did not hold"
+    cells[("hopper-medium", "stack_rsa")] = _cell(15.0)
+    assert claim.check(cells) == ("held", "average over hopper-medium: 20.0 vs 15.0")
+
+
+def test_goal_schedule_variants_evaluate_copies_of_the_stack_cell():
+    maze = next(t for t in rt.TABLES if t.name == "maze2d")
+    commands = {c.key: c.command for c in maze.columns}
+    for key in ("stack_progressive_only", "stack_no_goal_schedule"):
+        command = commands[key].format(dataset="maze2d-medium", arg="medium", root="W")
+        assert "cp -r W/maze2d-medium/stack/seed_$s/checkpoints" in command
+        assert "dstacks evaluate" in command and "dstacks run" not in command
+        assert command.endswith(f"--workdir W/maze2d-medium/{key}")

@@ -253,9 +253,34 @@ def gpu_train(root: str) -> str:
             f"`results/bench/`.\n")
 
 
+# ---------------------------------------------------------------------------------------------
+# The paper's claims in the reproduction tables
+
+REPRODUCTION_FILES = ("results/reproduction/maze2d.json",
+                      "results/reproduction/locomotion-mdp.json",
+                      "results/reproduction/locomotion-pomdp.json")
+
+
+def reproduction_claims(root: str) -> str:
+    body = []
+    for path in REPRODUCTION_FILES:
+        data = _load(root, path)
+        try:
+            claims = [(c["claim"], c["status"], c["evidence"]) for c in data["claims"]]
+            table = data["table"]
+        except (KeyError, TypeError) as e:
+            raise TableError(f"{path}: a claim lacks {e}") from e
+        body += [[f"[{table}](results/reproduction/{table}.md)", claim, f"**{status}**",
+                  evidence.replace("|", "/")] for claim, status, evidence in claims]
+    header = ["table", "the paper's claim", "at budget=cpu", "numbers"]
+    return (_table(header, body) + "\nEach claim as `tools/reproduction_tables.py` marks it "
+            "from the committed runs; " + ", ".join(f"`{p}`" for p in REPRODUCTION_FILES)
+            + ".\n")
+
+
 TABLES: dict[str, Callable[[str], str]] = {
     "quickstart": quickstart, "retention": retention, "env_steps": env_steps,
-    "gpu_plan": gpu_plan, "gpu_train": gpu_train,
+    "gpu_plan": gpu_plan, "gpu_train": gpu_train, "reproduction_claims": reproduction_claims,
 }
 
 

@@ -213,22 +213,34 @@ def _evaluate_variant(key: str, overrides: str) -> str:
     settings: per seed, a copy of the run directory, then `dstacks evaluate` of the copy."""
     source, target = "{root}/{dataset}/stack_mlp/seed_$s", "{root}/{dataset}/" + key + "/seed_$s"
     return (f"for s in 0 1 2; do mkdir -p {target} && cp -r {source}/checkpoints "
-            f"{source}/config.json {source}/metrics.jsonl {target}/ && dstacks evaluate "
-            "--config experiments/maze2d.py:{arg},budget=cpu --config.seed=$s "
+            f"{source}/config.json {source}/metrics.jsonl {source}/data.json {target}/ && "
+            "dstacks evaluate --config experiments/maze2d.py:{arg},budget=cpu --config.seed=$s "
             f"{MLP_KIND} {overrides} --workdir {target}; done")
+
+
+def _evaluate_stack_variant(key: str, overrides: str) -> str:
+    """The command of a column that evaluates the stack column's checkpoints with other planner
+    settings: a copy of its run directories, then one `dstacks evaluate` of the 3 seeds."""
+    source, target = "{root}/{dataset}/stack/seed_$s", "{root}/{dataset}/" + key + "/seed_$s"
+    return (f"for s in 0 1 2; do mkdir -p {target} && cp -r {source}/checkpoints "
+            f"{source}/config.json {source}/metrics.jsonl {source}/data.json {target}/; done && "
+            "dstacks evaluate --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+            f"{overrides} --workdir {{root}}/{{dataset}}/{key}")
 
 
 MAZE2D_COLUMNS = (
     Column("stack", "DS (progressive + goal hold)",
            "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
            "--workdir {root}/{dataset}/stack"),
+    # The goal-schedule variants evaluate the stack column's checkpoints: the schedule and the
+    # goal hold are planner settings, and training does not read them.
     Column("stack_progressive_only", "DS (progressive: the paper's)",
-           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
-           "--config.stack.goal_hold_radius=0.0 --workdir {root}/{dataset}/stack_progressive_only"),
+           _evaluate_stack_variant("stack_progressive_only",
+                                   "--config.stack.goal_hold_radius=0.0")),
     Column("stack_no_goal_schedule", "DS (no progressive, no hold)",
-           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
-           "--config.stack.goal_hold_radius=0.0 --config.stack.progressive_goal_rate=0.0 "
-           "--workdir {root}/{dataset}/stack_no_goal_schedule"),
+           _evaluate_stack_variant("stack_no_goal_schedule",
+                                   "--config.stack.goal_hold_radius=0.0 "
+                                   "--config.stack.progressive_goal_rate=0.0")),
     # The quickstart's planner (experiments/quickstart.py): an MLP inverse-dynamics action
     # module and progressive conditioning at 0.5 goal positions per env step. The goal-schedule
     # variants evaluate the same checkpoints (the schedule is a planner setting).
@@ -266,6 +278,10 @@ LOCOMOTION_COLUMNS = (
     Column("stack_no_reward", "DS (no reward module)",
            "dstacks run --config experiments/locomotion.py:{arg},budget=cpu --seeds 0,1,2 "
            "--config.stack.use_reward=false --workdir {root}/{dataset}/stack_no_reward"),
+    # The appendix's modelling-order ablation: rewards planned before the observations.
+    Column("stack_rsa", "DS (ordering R, S, A)",
+           "dstacks run --config experiments/locomotion.py:{arg},budget=cpu,ordering=rsa "
+           "--seeds 0,1,2 --workdir {root}/{dataset}/stack_rsa"),
 )
 _LOCO_BASELINES = {m: Column(m, report.BASELINE_NAMES[m], f"for s in 0 1 2; do dstacks run "
                              f"--config experiments/baselines.py:{m},{{arg}},budget=cpu "
@@ -339,7 +355,9 @@ TABLES = (
            Claim("Decision Stacks is at least DD on the MDP average (DD at its release's "
                  "target return)", average_at_least("stack", "dd_release_target", _LOCO_NAMES)),
            Claim("reward modelling helps", average_at_least("stack", "stack_no_reward",
-                                                            _LOCO_NAMES))),
+                                                            _LOCO_NAMES)),
+           Claim("ordering S, R, A is at least R, S, A",
+                 average_at_least("stack", "stack_rsa", _LOCO_NAMES))),
           arg=lambda dataset: dataset,
           notes=("BC, IQL and CQL train for the table's optimiser steps; their papers' recipes "
                  "run 1M. An episode's length is in its eval.json: a policy that stands still "
@@ -384,6 +402,14 @@ TABLES = (
 )
 
 
+def _run_devices(cell_dir: str, seeds: Sequence[str]) -> list[str]:
+    devices = set()
+    for seed in seeds:
+        with open(os.path.join(cell_dir, seed, "eval.json")) as f:
+            devices.add(json.load(f).get("device", "not recorded"))
+    return sorted(devices)
+
+
 def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> list[str]:
     """Copies RUN_FILES of every finished run (eval.json present) under
     work_root/<table>/<dataset>/<column>/seed_<s>/ into runs_dir with the same layout; returns the
@@ -415,7 +441,8 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
                     json.dump({"command": command, "seeds": seeds,
                                "collected_utc": datetime.datetime.now(datetime.timezone.utc)
                                .strftime("%Y-%m-%dT%H:%M:%SZ"),
-                               "host_cpu_count": os.cpu_count()}, f, indent=2)
+                               # where the seeds ran (their eval.json), not the collector
+                               "devices": _run_devices(target, seeds)}, f, indent=2)
                 copied.append(target)
     return copied
 
