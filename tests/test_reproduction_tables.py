@@ -205,3 +205,55 @@ def test_goal_schedule_variants_evaluate_copies_of_the_stack_cell():
         assert "cp -r W/maze2d-medium/stack/seed_$s/checkpoints" in command
         assert "dstacks evaluate" in command and "dstacks run" not in command
         assert command.endswith(f"--workdir W/maze2d-medium/{key}")
+
+
+def _missing(tmp_path, runs: str, work: str) -> list[str]:
+    return rt.missing_commands(work, runs, only_tables=("maze2d",), only_datasets=("maze2d-umaze",))
+
+
+def test_missing_lists_cells_with_too_few_seeds_one_job_per_line(tmp_path):
+    # stack (3 seeds) and its variants are complete; bc has 2 seeds, so it is not.
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5),
+                             "stack_no_goal_schedule": ([60.0, 70.0, 80.0], 0.6),
+                             "bc": ([60.0, 62.0], None)})
+    work = str(tmp_path / "work")
+    lines = _missing(tmp_path, runs, work)
+    keys = [line.split("--workdir ")[-1] for line in lines]
+    assert not any(k.endswith("/stack") or "/stack_progressive_only" in k
+                   or "/stack_no_goal_schedule" in k for k in keys)
+    # a baseline's seeds are separate jobs, each with its own seed and work dir
+    bc = [line for line in lines if "baselines.py:bc," in line]
+    assert bc == [f"dstacks run --config experiments/baselines.py:bc,maze2d-umaze,budget=cpu "
+                  f"--config.seed={s} --workdir {work}/maze2d/maze2d-umaze/bc/seed_{s}"
+                  for s in range(3)]
+    # the MLP-action stack is missing with its variants: one line trains it, then evaluates them
+    mlp = [line for line in lines if "--workdir " + work + "/maze2d/maze2d-umaze/stack_mlp " in line]
+    assert len(mlp) == 1 and mlp[0].index("stack_mlp_progressive_only") < \
+        mlp[0].index("stack_mlp_no_goal_schedule")
+    assert not any("stack_mlp_progressive_only" in line for line in lines if line not in mlp)
+
+
+def test_a_missing_variant_retrains_its_source_unless_the_work_root_holds_checkpoints(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "bc": ([60.0, 62.0, 61.0], None)})
+    work = tmp_path / "work"
+    lines = _missing(tmp_path, runs, str(work))
+    chained = [line for line in lines if "stack_progressive_only" in line]
+    assert len(chained) == 1 and chained[0].startswith(
+        "dstacks run --config experiments/maze2d.py:umaze,budget=cpu --seeds 0,1,2 --workdir")
+    assert "stack_no_goal_schedule" in chained[0]
+    (work / "maze2d" / "maze2d-umaze" / "stack" / "seed_0" / "checkpoints").mkdir(parents=True)
+    lines = _missing(tmp_path, runs, str(work))
+    variants = [line for line in lines if "stack_progressive_only" in line
+                or "stack_no_goal_schedule" in line]
+    assert len(variants) == 2 and not any(line.startswith("dstacks run") for line in variants)
+
+
+def test_missing_rejects_an_unknown_table_or_dataset(capsys):
+    for flag in (["--table", "maze3d"], ["--dataset", "hopper-easy"]):
+        with pytest.raises(SystemExit):
+            rt.main(["--missing", "/tmp/work", *flag])
+        assert "unknown table or dataset" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        rt.main(["--table", "maze2d"])

@@ -3,6 +3,7 @@
     python tools/reproduction_tables.py --collect WORK_ROOT   # copy finished runs' small files in
     python tools/reproduction_tables.py                       # rewrite the tables from them
     python tools/reproduction_tables.py --check               # exit 1 if a table is out of date
+    python tools/reproduction_tables.py --missing WORK_ROOT   # the commands of the cells not run
 
 Each table cell is a folder of run directories, one per training seed:
 
@@ -468,6 +469,82 @@ def full_cells(cells: dict) -> dict:
     return {key: cell for key, cell in cells.items() if cell["num_seeds"] >= MIN_SEEDS}
 
 
+_PER_SEED_PREFIX, _PER_SEED_SUFFIX = "for s in 0 1 2; do ", "; done"
+
+
+def _seed_count(cell_dir: str) -> int:
+    return len([d for d in os.listdir(cell_dir) if d.startswith("seed_")
+                and os.path.exists(os.path.join(cell_dir, d, "eval.json"))]) \
+        if os.path.isdir(cell_dir) else 0
+
+
+def _source_column(column: Column, columns: Sequence[Column]) -> Column | None:
+    """The column whose run directories `column`'s command reads (a goal-schedule variant or a
+    target-return column evaluates another column's checkpoints), or None."""
+    for other in columns:
+        if other.key != column.key and "{root}/{dataset}/" + other.key + "/" in column.command:
+            return other
+    return None
+
+
+def _per_seed(command: str) -> list[str]:
+    """A `for s in 0 1 2; do X; done` command as its three independent runs; else [command]."""
+    body = command[len(_PER_SEED_PREFIX):-len(_PER_SEED_SUFFIX)]
+    if (command.startswith(_PER_SEED_PREFIX) and command.endswith(_PER_SEED_SUFFIX)
+            and _PER_SEED_SUFFIX not in body):
+        return [body.replace("$s", str(seed)) for seed in range(MIN_SEEDS)]
+    return [command]
+
+
+def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES,
+                     only_tables: Sequence[str] = (), only_datasets: Sequence[str] = ()
+                     ) -> list[str]:
+    """Shell commands that run every cell with fewer than MIN_SEEDS seeds in runs_dir, into
+    work_root/<table>/ (then `--collect work_root`): one line per job that can run beside the
+    others. A baseline column's seeds are separate lines. A column that evaluates another
+    column's checkpoints follows that column on its line when work_root holds no checkpoints of
+    it (committed runs keep none): the source is then retrained, and its cell replaced when
+    collected."""
+    lines = []
+    for table in tables:
+        if only_tables and table.name not in only_tables:
+            continue
+        for dataset in table.datasets:
+            if only_datasets and dataset not in only_datasets:
+                continue
+
+            def command(column: Column) -> str:
+                return column.command.format(dataset=dataset, arg=table.arg(dataset),
+                                             root=os.path.join(work_root, table.name))
+
+            def missing(column: Column) -> bool:
+                return _seed_count(os.path.join(runs_dir, table.name, dataset,
+                                                column.key)) < MIN_SEEDS
+
+            chains: dict[str, list[Column]] = {}  # source key -> its missing dependents
+            for column in table.columns:
+                source = _source_column(column, table.columns)
+                if source is None:
+                    if missing(column):
+                        chains.setdefault(column.key, [])
+                    continue
+                if not missing(column):
+                    continue
+                checkpoints = os.path.join(work_root, table.name, dataset, source.key,
+                                           "seed_0", "checkpoints")
+                if os.path.isdir(checkpoints) and not missing(source):
+                    lines.extend(_per_seed(command(column)))
+                else:
+                    chains.setdefault(source.key, []).append(column)
+            by_key = {c.key: c for c in table.columns}
+            for key, dependents in chains.items():
+                if not dependents:
+                    lines.extend(_per_seed(command(by_key[key])))
+                else:
+                    lines.append(" && ".join(command(c) for c in [by_key[key], *dependents]))
+    return lines
+
+
 def table_cells(table: Table, runs_dir: str) -> dict:
     """{(dataset, column key): report row} of the cells present."""
     cells = {}
@@ -668,9 +745,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--collect", metavar="WORK_ROOT",
                         help="first copy the finished runs under WORK_ROOT/<table>/ in")
     parser.add_argument("--check", action="store_true", help="exit 1 if a table is out of date")
+    parser.add_argument("--missing", metavar="WORK_ROOT",
+                        help="print the commands of the cells not yet run (fewer than 3 seeds), "
+                             "one job per line, into WORK_ROOT/<table>/, and exit")
+    parser.add_argument("--table", action="append", default=[], help="with --missing: only "
+                        "this table (repeatable)")
+    parser.add_argument("--dataset", action="append", default=[], help="with --missing: only "
+                        "this dataset (repeatable)")
     parser.add_argument("--root", default=ROOT, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     runs_dir, out_dir = (os.path.join(args.root, p) for p in (RUNS_DIR, OUT_DIR))
+    unknown = sorted(set(args.table) - {t.name for t in TABLES}) + sorted(
+        set(args.dataset) - {d for t in TABLES for d in t.datasets})
+    if unknown:
+        parser.error(f"unknown table or dataset {unknown}; tables {[t.name for t in TABLES]}, "
+                     f"datasets {sorted({d for t in TABLES for d in t.datasets})}")
+    if (args.table or args.dataset) and not args.missing:
+        parser.error("--table and --dataset select cells for --missing")
+    if args.missing:
+        for line in missing_commands(args.missing, runs_dir, TABLES, args.table, args.dataset):
+            print(line)
+        return 0
     if args.check:
         stale = check(runs_dir, out_dir)
         for path in stale:
