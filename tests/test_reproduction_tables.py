@@ -243,7 +243,12 @@ def test_a_missing_variant_retrains_its_source_unless_the_work_root_holds_checkp
     assert len(chained) == 1 and chained[0].startswith(
         "dstacks run --config experiments/maze2d.py:umaze,budget=cpu --seeds 0,1,2 --workdir")
     assert "stack_no_goal_schedule" in chained[0]
-    (work / "maze2d" / "maze2d-umaze" / "stack" / "seed_0" / "checkpoints").mkdir(parents=True)
+    for seed in range(3):
+        run = work / "maze2d" / "maze2d-umaze" / "stack" / f"seed_{seed}"
+        (run / "checkpoints").mkdir(parents=True)
+        lines = _missing(tmp_path, runs, str(work))  # seeds without eval.json are not finished
+        assert len([line for line in lines if "stack_progressive_only" in line]) == 1
+        (run / "eval.json").write_text("{}")
     lines = _missing(tmp_path, runs, str(work))
     variants = [line for line in lines if "stack_progressive_only" in line
                 or "stack_no_goal_schedule" in line]

@@ -502,9 +502,9 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
     """Shell commands that run every cell with fewer than MIN_SEEDS seeds in runs_dir, into
     work_root/<table>/ (then `--collect work_root`): one line per job that can run beside the
     others. A baseline column's seeds are separate lines. A column that evaluates another
-    column's checkpoints follows that column on its line when work_root holds no checkpoints of
-    it (committed runs keep none): the source is then retrained, and its cell replaced when
-    collected."""
+    column's checkpoints follows that column on its line unless work_root holds finished runs
+    of it, every seed with its checkpoints (committed runs keep none): the source is then
+    retrained, and its cell replaced when collected."""
     lines = []
     for table in tables:
         if only_tables and table.name not in only_tables:
@@ -530,9 +530,12 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                     continue
                 if not missing(column):
                     continue
-                checkpoints = os.path.join(work_root, table.name, dataset, source.key,
-                                           "seed_0", "checkpoints")
-                if os.path.isdir(checkpoints) and not missing(source):
+                # Finished source runs in work_root (checkpoints and eval.json per seed) are
+                # collected with the variant, so the two cells stay one training.
+                source_runs = [os.path.join(work_root, table.name, dataset, source.key,
+                                            f"seed_{seed}") for seed in range(MIN_SEEDS)]
+                if all(os.path.isdir(os.path.join(run, "checkpoints"))
+                       and os.path.exists(os.path.join(run, "eval.json")) for run in source_runs):
                     lines.extend(_per_seed(command(column)))
                 else:
                     chains.setdefault(source.key, []).append(column)
