@@ -142,6 +142,32 @@ def apply_cpu_train(train: ml_collections.ConfigDict, steps: int) -> None:
         train[role].update(CPU_OPTIMIZER)
 
 
+# CPU-sized transformers of every role (locomotion budget=cpu).
+LOCOMOTION_CPU_TRANSFORMER = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2,
+                                  ffn_dim=256)
+# Replanning from the previous plan re-noised to 4 of the 20 levels: evaluation (1000-step
+# episodes, a plan every step) is 5x cheaper in the observation module.
+LOCOMOTION_CPU_WARM_START_STEPS = 4
+
+
+def apply_locomotion_cpu_model(config: ml_collections.ConfigDict,
+                               horizon: int = LOCOMOTION_CPU_HORIZON,
+                               context: tuple[int, int] = LOCOMOTION_CPU_CONTEXT,
+                               steps: int = LOCOMOTION_CPU_TRAIN_STEPS) -> None:
+    """budget=cpu on a paper locomotion `config` (`locomotion_config`), in place: CPU-sized
+    modules of every kind and role and the short run; the sampler's conditioning (guidance
+    weight, temperature) stays the paper's. MLP modules keep the paper's 2 x 512."""
+    stack = config.stack
+    for role in ("observation", "reward", "action"):
+        stack[role].unet.update(CPU_UNET)
+        stack[role].diffusion.update(dict(num_steps=CPU_DIFFUSION_STEPS, ddim_steps=10))
+        stack[role].transformer.update(LOCOMOTION_CPU_TRANSFORMER)
+    stack.observation.diffusion.warm_start_steps = LOCOMOTION_CPU_WARM_START_STEPS
+    stack.update(dict(obs_horizon=horizon, context_history=context[0],
+                      context_future=context[1]))
+    apply_cpu_train(config.train, steps)
+
+
 # ---------------------------------------------------------------------------------------------
 # The config argument: "positional,...,key=value,..."
 

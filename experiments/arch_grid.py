@@ -4,10 +4,17 @@ kind, 2 x 3 x 3 = 18 stacks (the paper's Table 5).
     dstacks run --config experiments/arch_grid.py:diffusion,transformer,diffusion   # best, 58.2
     dstacks run --config experiments/arch_grid.py:transformer,mlp,mlp,budget=0.01
 
-Argument: '<observation>,<reward>,<action>[,budget=1.0]', observation in {diffusion,
-transformer}, reward and action in {diffusion, transformer, mlp}; no argument = the paper's best
-(diffusion, transformer, diffusion). budget scales train.steps (2e6 at 1.0) and the log /
-checkpoint / EMA-start steps.
+Argument: '<observation>,<reward>,<action>[,budget=paper|cpu|<number>]', observation in
+{diffusion, transformer}, reward and action in {diffusion, transformer, mlp}; no argument = the
+paper's best (diffusion, transformer, diffusion). budget: paper (the default, = 1.0) or a number
+scales train.steps (2e6 at 1.0) and the log / checkpoint / EMA-start steps; cpu is the
+locomotion table's CPU cell (experiments/locomotion.py, budget=cpu) with these module kinds:
+every diffusion module a U-Net 32 x (1, 2, 4) with K = 20, every transformer of width 64 (2 + 2
+layers), MLPs the paper's 2 x 512, a plan of 32 steps over 8 past + 8 planned, 3,000 steps of
+Adam 1e-3. The grid's cells at that budget (3 seeds each, `--seeds 0,1,2`) form the table
+results/reproduction/arch-grid.md.
+
+    dstacks run --config experiments/arch_grid.py:transformer,mlp,diffusion,budget=cpu --seeds 0,1,2
 
 Each module has the paper's sizes for its role and kind (dstacks_jax/paper_recipes.py): observation
 diffusion U-Net 128 x (1, 4, 8) K = 200 guidance 2.2 temperature 0.5, observation GPT 512 x 4
@@ -35,9 +42,15 @@ def combinations() -> list[str]:
 
 
 def get_config(arg: str = "diffusion,transformer,diffusion") -> ml_collections.ConfigDict:
-    args = paper_recipes.parse_arg(arg, ("observation", "reward", "action"), {"budget": 1.0})
+    args = paper_recipes.parse_arg(arg, ("observation", "reward", "action"), {"budget": "paper"})
     observation = paper_recipes.check_choice("observation", args["observation"], OBSERVATION_KINDS)
     reward = paper_recipes.check_choice("reward", args["reward"], REWARD_KINDS)
     action = paper_recipes.check_choice("action", args["action"], ACTION_KINDS)
-    return paper_recipes.locomotion_config("hopper", "medium", pomdp=True, budget=args["budget"],
-                                           observation=observation, reward=reward, action=action)
+    kinds = dict(observation=observation, reward=reward, action=action)
+    if args["budget"] == "cpu":
+        config = paper_recipes.locomotion_config("hopper", "medium", pomdp=True, **kinds)
+        paper_recipes.apply_locomotion_cpu_model(config)
+        return config
+    return paper_recipes.locomotion_config("hopper", "medium", pomdp=True,
+                                           budget=paper_recipes.paper_budget(args["budget"]),
+                                           **kinds)

@@ -84,24 +84,5 @@ def cpu_config(env: str, dataset: str, pomdp: bool | str = False,
                **stack_options) -> ml_collections.ConfigDict:
     """budget=cpu: the paper's experiment with a CPU-sized model and run."""
     config = paper_recipes.locomotion_config(env, dataset, pomdp=pomdp, **stack_options)
-    apply_cpu_model(config, CPU_HORIZON, CPU_CONTEXT, CPU_TRAIN_STEPS)
+    paper_recipes.apply_locomotion_cpu_model(config, CPU_HORIZON, CPU_CONTEXT, CPU_TRAIN_STEPS)
     return config
-
-
-def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, context: tuple[int, int],
-                    steps: int) -> None:
-    """CPU-sized modules and run on a paper locomotion `config`, in place; the sampler's
-    conditioning (guidance weight, temperature) stays the paper's."""
-    transformer = dict(hidden=64, num_heads=2, num_layers=2, num_decoder_layers=2, ffn_dim=256)
-    stack = config.stack
-    for role in ("observation", "reward", "action"):
-        stack[role].unet.update(paper_recipes.CPU_UNET)
-        stack[role].diffusion.update(dict(num_steps=paper_recipes.CPU_DIFFUSION_STEPS,
-                                          ddim_steps=10))
-        stack[role].transformer.update(transformer)
-    # Replanning from the previous plan re-noised to 4 of the 20 levels: evaluation (1000-step
-    # episodes, a plan every step) is 5x cheaper in the observation module.
-    stack.observation.diffusion.warm_start_steps = 4
-    stack.update(dict(obs_horizon=horizon, context_history=context[0],
-                      context_future=context[1]))
-    paper_recipes.apply_cpu_train(config.train, steps)

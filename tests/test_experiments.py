@@ -57,6 +57,7 @@ ALL_CASES = (
     + [("maze2d", f"{m},multi_goal={g}") for m in ("umaze", "medium", "large")
        for g in ("false", "true")]
     + [("arch_grid", c) for c in load("arch_grid").combinations()]
+    + [("arch_grid", f"{c},budget=cpu") for c in load("arch_grid").combinations()]
     + [("reward_ablation", f"{d},use_reward={u},pomdp={p}")
        for d in ("hopper-medium", "walker2d-medium", "halfcheetah-medium")
        for u in ("true", "false") for p in ("false", "true")]
@@ -116,6 +117,18 @@ def test_arch_grid_has_18_distinct_stacks():
         _, stack = parse_experiment(get_config("arch_grid", arg))
         kinds.add(tuple(stack[role]["kind"] for role in ROLES))
     assert len(kinds) == 18
+
+
+def test_arch_grid_cpu_budget_is_the_locomotion_cpu_cell_with_its_module_kinds():
+    # The paper's kinds at budget=cpu are the POMDP table's hopper-medium stack, exactly.
+    assert get_config("arch_grid", "diffusion,transformer,transformer,budget=cpu").to_dict() == \
+        get_config("locomotion", "hopper-medium,pomdp=true,budget=cpu").to_dict()
+    config = get_config("arch_grid", "transformer,mlp,diffusion,budget=cpu")
+    assert [config.stack[role].kind for role in ROLES] == ["transformer", "mlp", "diffusion"]
+    assert config.stack.observation.transformer.hidden == 64
+    assert config.stack.action.unet.dim == 32 and config.stack.action.diffusion.num_steps == 20
+    assert config.train.steps == 3000 and config.stack.obs_horizon == 32
+    assert get_config("arch_grid", "transformer,mlp,diffusion").train.steps == 2_000_000
 
 
 def test_locomotion_paper_values():
@@ -234,6 +247,7 @@ def test_named_budgets():
     ("arch_grid", "diffusion,transformer,gan", "action"),
     ("arch_grid", "mlp,transformer,mlp", "observation"),
     ("arch_grid", "diffusion,transformer,mlp,mlp", "positional"),
+    ("arch_grid", "diffusion,transformer,mlp,budget=gpu", "budget"),
     ("compositional", "rotate45,dense", "action"),
     ("compositional", "reflect_x,shaped", "reward"),
 ])
