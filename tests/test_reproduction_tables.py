@@ -262,3 +262,45 @@ def test_missing_rejects_an_unknown_table_or_dataset(capsys):
         assert "unknown table or dataset" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         rt.main(["--table", "maze2d"])
+
+
+def test_the_architecture_grid_claims_and_its_grid_view():
+    table = next(t for t in rt.TABLES if t.name == "arch-grid")
+    assert len(table.columns) == 18 and len({c.key for c in table.columns}) == 18
+    mixed, mlp = table.claims
+    key = rt.grid_key
+    cells = {("hopper-medium", key("diffusion", "diffusion", "diffusion")): _cell(50.0),
+             ("hopper-medium", key("transformer", "transformer", "transformer")): _cell(40.0)}
+    assert mixed.check(cells)[0] == "not run"  # no mixed stack yet
+    cells[("hopper-medium", key("diffusion", "transformer", "diffusion"))] = _cell(55.0)
+    status, why = mixed.check(cells)
+    assert status == "held" and "diffusion / transformer / diffusion 55.0" in why
+    cells[("hopper-medium", key("transformer", "transformer", "transformer"))] = _cell(60.0)
+    assert mixed.check(cells)[0] == "did not hold"
+    assert mlp.check(cells)[0] == "not run"  # no pair has all three action kinds
+    for action, score in (("diffusion", 30.0), ("transformer", 35.0), ("mlp", 20.0)):
+        cells[("hopper-medium", key("transformer", "mlp", action))] = _cell(score)
+    assert mlp.check(cells) == ("held", "average over 1 (observation, reward) pair(s): "
+                                "diffusion action 30.0, transformer action 35.0, mlp action 20.0")
+    cells[("hopper-medium", key("transformer", "mlp", "mlp"))] = _cell(32.0)
+    assert mlp.check(cells)[0] == "did not hold"
+    view = table.view(cells)
+    assert "| transformer / mlp | 30.0 +- 1.0 | 35.0 +- 1.0 | 32.0 +- 1.0 |" in view
+    assert "| diffusion / mlp | not run | not run | not run |" in view
+
+
+def test_the_architecture_grid_commands_name_their_module_kinds():
+    table = next(t for t in rt.TABLES if t.name == "arch-grid")
+    column = next(c for c in table.columns if c.key == "transformer_mlp_diffusion")
+    assert column.command.format(dataset="hopper-medium", arg="", root="W") == (
+        "dstacks run --config experiments/arch_grid.py:transformer,mlp,diffusion,budget=cpu "
+        "--seeds 0,1,2 --workdir W/hopper-medium/transformer_mlp_diffusion")
+
+
+def test_the_architecture_grid_table_covers_the_experiment_files_combinations():
+    from dstacks_jax.experiment.spec import load_experiment_module
+
+    grid = load_experiment_module(os.path.join(ROOT, "experiments", "arch_grid.py"))
+    table = next(t for t in rt.TABLES if t.name == "arch-grid")
+    assert [c.key for c in table.columns] == [rt.grid_key(*arg.split(","))
+                                              for arg in grid.combinations()]

@@ -72,6 +72,8 @@ class Table:
     notes: tuple[str, ...] = ()  # printed under the claims
     # Checks of the baselines themselves (not the paper's claims), printed in their own section.
     checks: tuple[Claim, ...] = ()
+    # Extra markdown lines after the main table, from the cells (e.g. a grid layout).
+    view: Callable[[dict], list[str]] | None = None
 
 
 def _fmt(cell: dict | None) -> str:
@@ -317,6 +319,74 @@ _DATASET_NOTE = (
     "machine's regenerated walker2d-medium and halfcheetah-medium agree with their summaries in "
     "every statistic, the GPU machine's unsummarised files in their episode counts.")
 
+# The architecture grid (the paper's Table 5): hopper-medium POMDP, every observation x reward x
+# action module kind (experiments/arch_grid.py); a column per combination.
+GRID_OBSERVATION_KINDS = ("diffusion", "transformer")
+GRID_REWARD_KINDS = GRID_ACTION_KINDS = ("diffusion", "transformer", "mlp")
+
+
+def grid_key(observation: str, reward: str, action: str) -> str:
+    return f"{observation}_{reward}_{action}"
+
+
+GRID_COLUMNS = tuple(
+    Column(grid_key(o, r, a), f"{o} / {r} / {a}",
+           f"dstacks run --config experiments/arch_grid.py:{o},{r},{a},budget=cpu --seeds 0,1,2 "
+           f"--workdir {{root}}/{{dataset}}/{grid_key(o, r, a)}")
+    for o in GRID_OBSERVATION_KINDS for r in GRID_REWARD_KINDS for a in GRID_ACTION_KINDS)
+_GRID_NAMES = {c.key: c.label for c in GRID_COLUMNS}
+_GRID_PURE = {kind: grid_key(kind, kind, kind) for kind in ("diffusion", "transformer")}
+
+
+def _grid_scores(cells: dict) -> dict[str, float]:
+    return {k: cell["score_mean"] for (_, k), cell in cells.items()}
+
+
+def hybrid_beats_pure(cells: dict) -> tuple[str, str]:
+    """The best mixed stack beats both single-kind stacks (all diffusion, all transformer)."""
+    scores = _grid_scores(cells)
+    hybrids = {k: v for k, v in scores.items() if k not in _GRID_PURE.values()}
+    missing = [_GRID_NAMES[k] for k in _GRID_PURE.values() if k not in scores]
+    if missing or not hybrids:
+        return "not run", ("needs " + ", ".join(missing) if missing else "no mixed stack run")
+    best = max(hybrids, key=hybrids.get)
+    pure = {k: scores[k] for k in _GRID_PURE.values()}
+    status = "held" if all(hybrids[best] > v for v in pure.values()) else "did not hold"
+    return status, (f"best mixed {_GRID_NAMES[best]} {hybrids[best]:.1f} ({len(hybrids)} run); "
+                    + ", ".join(f"{_GRID_NAMES[k]} {v:.1f}" for k, v in pure.items()))
+
+
+def mlp_actions_trail(cells: dict) -> tuple[str, str]:
+    """Over the (observation, reward) pairs with all three action kinds run, the MLP action
+    module's average is below both generative ones'."""
+    scores = _grid_scores(cells)
+    pairs = [(o, r) for o in GRID_OBSERVATION_KINDS for r in GRID_REWARD_KINDS
+             if all(grid_key(o, r, a) in scores for a in GRID_ACTION_KINDS)]
+    if not pairs:
+        return "not run", "no (observation, reward) pair has all three action kinds"
+    means = {a: sum(scores[grid_key(o, r, a)] for o, r in pairs) / len(pairs)
+             for a in GRID_ACTION_KINDS}
+    status = "held" if means["mlp"] < min(means["diffusion"], means["transformer"]) \
+        else "did not hold"
+    return status, (f"average over {len(pairs)} (observation, reward) pair(s): "
+                    + ", ".join(f"{a} action {v:.1f}" for a, v in means.items()))
+
+
+def grid_view(cells: dict) -> list[str]:
+    """The cells as the paper lays them out: a row per observation / reward kind, a column per
+    action kind."""
+    lines = ["The same cells as a grid (a row per observation / reward module kind, a column "
+             "per action module kind):", "",
+             "| observation / reward | " + " | ".join(f"{a} action" for a in GRID_ACTION_KINDS)
+             + " |", "|---|" + "---|" * len(GRID_ACTION_KINDS)]
+    by_key = {k: cell for (_, k), cell in cells.items()}
+    for o in GRID_OBSERVATION_KINDS:
+        for r in GRID_REWARD_KINDS:
+            lines.append(f"| {o} / {r} | " + " | ".join(
+                _fmt(by_key.get(grid_key(o, r, a))) for a in GRID_ACTION_KINDS) + " |")
+    return lines + [""]
+
+
 TABLES = (
     Table("maze2d", "Maze2D, single goal (the paper's Table 1)",
           "budget=cpu of experiments/maze2d.py for every method: the same generated dataset, the "
@@ -400,6 +470,25 @@ TABLES = (
                  best_average("stack", [c.key for c in LOCOMOTION_COLUMNS
                                         if not c.key.startswith("stack")], _LOCO_NAMES))),
           arg=lambda dataset: f"{dataset},pomdp=true", notes=(_DATASET_NOTE,)),
+    Table("arch-grid", "Architecture grid: hopper-medium POMDP, 2 x 3 x 3 module kinds (the "
+          "paper's Table 5)",
+          "budget=cpu of experiments/arch_grid.py for every combination: the locomotion table's "
+          "CPU stack (diffusion modules U-Net 32 x (1, 2, 4) with K = 20, transformers of width "
+          "64, MLPs 2 x 512, a plan of 32 steps) with the column's observation / reward / action "
+          "module kinds, 3,000 optimiser steps on the same dataset, 3 training seeds x 15 "
+          "evaluation episodes per cell",
+          ("hopper-medium",), GRID_COLUMNS,
+          (Claim("a mixed stack beats both single-kind stacks (the paper's best: diffusion / "
+                 "transformer / diffusion)", hybrid_beats_pure),
+           Claim("MLP action modules are outperformed by generative ones", mlp_actions_trail)),
+          arg=lambda dataset: dataset,
+          notes=("diffusion / transformer / transformer is the locomotion-pomdp table's DS "
+                 "configuration on hopper-medium (the same config; each table runs its own).",
+                 "Each cell trains its three modules together. The paper trains 2 + 3 + 3 "
+                 "modules once and combines them (dstacks_jax.checkpoints."
+                 "load_stack_from_modules does that here); separate training only costs more.",
+                 _DATASET_NOTE),
+          view=grid_view),
 )
 
 
@@ -653,6 +742,8 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
             lines.append(f"| {d} | " + " | ".join(_fmt(cells.get((d, c.key))) for c in columns)
                          + " |")
         lines.append("")
+        if table.view is not None:
+            lines += table.view(cells)
         if any(r["left_fraction"] is not None for r in rows):
             lines += _cell_statistics(
                 "Goal reaching (Maze2D; mean across seeds): episodes that reached the goal / of "
@@ -685,7 +776,8 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
     lines += ["```", "",
               "DATASET is the row's name; ARG is the experiment file's argument for it"
               + {"maze2d": " (umaze, medium, large)", "locomotion-mdp": " (the dataset name)",
-                 "locomotion-pomdp": " (the dataset name followed by ,pomdp=true)"}
+                 "locomotion-pomdp": " (the dataset name followed by ,pomdp=true)",
+                 "arch-grid": " (unused: each column names its module kinds)"}
               .get(table.name, "") + ".", ""]
     record = {"table": table.name, "title": table.title, "budget": table.budget,
               "cells": [dict(column=k, **v) for (_, k), v in sorted(cells.items())],
