@@ -194,7 +194,11 @@ def test_the_ordering_ablation_compares_the_papers_order_with_rewards_first():
     cells = {("hopper-medium", "stack"): _cell(20.0), ("hopper-medium", "stack_rsa"): _cell(25.0)}
     assert claim.check(cells)[0] == "did not hold"
     cells[("hopper-medium", "stack_rsa")] = _cell(15.0)
-    assert claim.check(cells) == ("held", "average over hopper-medium: 20.0 vs 15.0")
+    assert claim.check(cells) == ("held", "average over hopper-medium: 20.0 vs 15.0; "
+                                  "difference +5.0 +- 1.4")
+    cells[("hopper-medium", "stack_rsa")] = _cell(19.0)  # 1.0 apart: within 1.4
+    assert claim.check(cells) == ("held", "average over hopper-medium: 20.0 vs 19.0; difference "
+                                  "+1.0 +- 1.4 (within one standard error: a weak verdict)")
 
 
 def test_goal_schedule_variants_evaluate_copies_of_the_stack_cell():

@@ -111,8 +111,20 @@ def average_at_least(a: str, b: str, names: dict) -> Callable[[dict], tuple[str,
         mean_b = sum(y["score_mean"] for _, _, y in pairs) / len(pairs)
         status = "held" if mean_a >= mean_b else "did not hold"
         return status, (f"average over {', '.join(d for d, _, _ in pairs)}: "
-                        f"{mean_a:.1f} vs {mean_b:.1f}")
+                        f"{mean_a:.1f} vs {mean_b:.1f}" + _difference_noise(pairs))
     return check
+
+
+def _difference_noise(pairs: Sequence[tuple[str, dict, dict]]) -> str:
+    """The difference of two averages of cells with its standard error (the cells' seeds are
+    independent): a verdict on a difference within it is a weak one, and the text says so."""
+    errors = [e for _, x, y in pairs for e in (x["score_stderr"], y["score_stderr"])]
+    if any(e is None for e in errors):
+        return ""
+    difference = sum(x["score_mean"] - y["score_mean"] for _, x, y in pairs) / len(pairs)
+    stderr = sum(e * e for e in errors) ** 0.5 / len(pairs)
+    weak = " (within one standard error: a weak verdict)" if abs(difference) <= stderr else ""
+    return f"; difference {difference:+.1f} +- {stderr:.1f}{weak}"
 
 
 def best_average(a: str, others: Sequence[str], names: dict) -> Callable[[dict], tuple[str, str]]:
