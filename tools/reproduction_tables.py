@@ -512,6 +512,14 @@ def _run_devices(cell_dir: str, seeds: Sequence[str]) -> list[str]:
     return sorted(devices)
 
 
+def finished_seeds(cell_dir: str) -> list[str]:
+    """The seed_<s> folders of a cell whose run finished (eval.json written), sorted."""
+    if not os.path.isdir(cell_dir):
+        return []
+    return sorted(d for d in os.listdir(cell_dir) if d.startswith("seed_")
+                  and os.path.exists(os.path.join(cell_dir, d, "eval.json")))
+
+
 def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> list[str]:
     """Copies RUN_FILES of every finished run (eval.json present) under
     work_root/<table>/<dataset>/<column>/seed_<s>/ into runs_dir with the same layout; returns the
@@ -521,9 +529,7 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
         for dataset in table.datasets:
             for column in table.columns:
                 source = os.path.join(work_root, table.name, dataset, column.key)
-                seeds = sorted(d for d in os.listdir(source) if d.startswith("seed_")
-                               and os.path.exists(os.path.join(source, d, "eval.json"))) \
-                    if os.path.isdir(source) else []
+                seeds = finished_seeds(source)
                 if not seeds:
                     continue
                 target = os.path.join(runs_dir, table.name, dataset, column.key)
@@ -573,10 +579,6 @@ def full_cells(cells: dict) -> dict:
 _PER_SEED_PREFIX, _PER_SEED_SUFFIX = "for s in 0 1 2; do ", "; done"
 
 
-def _seed_count(cell_dir: str) -> int:
-    return len([d for d in os.listdir(cell_dir) if d.startswith("seed_")
-                and os.path.exists(os.path.join(cell_dir, d, "eval.json"))]) \
-        if os.path.isdir(cell_dir) else 0
 
 
 def _source_column(column: Column, columns: Sequence[Column]) -> Column | None:
@@ -610,6 +612,7 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
     for table in tables:
         if only_tables and table.name not in only_tables:
             continue
+        by_key = {c.key: c for c in table.columns}
         for dataset in table.datasets:
             if only_datasets and dataset not in only_datasets:
                 continue
@@ -619,8 +622,8 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                                              root=os.path.join(work_root, table.name))
 
             def missing(column: Column) -> bool:
-                return _seed_count(os.path.join(runs_dir, table.name, dataset,
-                                                column.key)) < MIN_SEEDS
+                return len(finished_seeds(os.path.join(runs_dir, table.name, dataset,
+                                                       column.key))) < MIN_SEEDS
 
             chains: dict[str, list[Column]] = {}  # source key -> its missing dependents
             for column in table.columns:
@@ -633,14 +636,14 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                     continue
                 # Finished source runs in work_root (checkpoints and eval.json per seed) are
                 # collected with the variant, so the two cells stay one training.
-                source_runs = [os.path.join(work_root, table.name, dataset, source.key,
-                                            f"seed_{seed}") for seed in range(MIN_SEEDS)]
-                if all(os.path.isdir(os.path.join(run, "checkpoints"))
-                       and os.path.exists(os.path.join(run, "eval.json")) for run in source_runs):
+                source_dir = os.path.join(work_root, table.name, dataset, source.key)
+                seeds = [f"seed_{seed}" for seed in range(MIN_SEEDS)]
+                if set(seeds) <= set(finished_seeds(source_dir)) and all(
+                        os.path.isdir(os.path.join(source_dir, seed, "checkpoints"))
+                        for seed in seeds):
                     lines.extend(_per_seed(command(column)))
                 else:
                     chains.setdefault(source.key, []).append(column)
-            by_key = {c.key: c for c in table.columns}
             for key, dependents in chains.items():
                 if not dependents:
                     lines.extend(_per_seed(command(by_key[key])))
