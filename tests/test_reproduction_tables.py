@@ -308,3 +308,18 @@ def test_the_architecture_grid_table_covers_the_experiment_files_combinations():
     table = next(t for t in rt.TABLES if t.name == "arch-grid")
     assert [c.key for c in table.columns] == [rt.grid_key(*arg.split(","))
                                               for arg in grid.combinations()]
+
+
+def test_the_pomdp_average_compares_methods_not_evaluation_settings():
+    table = next(t for t in rt.TABLES if t.name == "locomotion-pomdp")
+    claim = next(c for c in table.claims if c.text.endswith("best on the POMDP average"))
+    cells = {(d, k): _cell(v) for d in ("hopper-medium", "walker2d-medium")
+             for k, v in (("stack", 30.0), ("bc", 20.0), ("dd", 10.0))}
+    # A re-evaluation of DD's checkpoints on one dataset neither competes nor narrows the average.
+    cells[("walker2d-medium", "dd_release_target")] = _cell(90.0)
+    status, why = claim.check(cells)
+    assert status == "held"
+    assert why.startswith("average over hopper-medium, walker2d-medium: DS 30.0, BC 20.0, DD 10.0")
+    cells[("hopper-medium", "iql")] = _cell(50.0)
+    cells[("walker2d-medium", "iql")] = _cell(40.0)
+    assert claim.check(cells)[0] == "did not hold"

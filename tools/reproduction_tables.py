@@ -479,8 +479,10 @@ TABLES = (
           (Claim("Decision Stacks beats BC on every dataset",
                  beats_everywhere("stack", "bc", _LOCO_NAMES)),
            Claim("Decision Stacks is best on the POMDP average",
-                 best_average("stack", [c.key for c in LOCOMOTION_COLUMNS
-                                        if not c.key.startswith("stack")], _LOCO_NAMES))),
+                 # Against the paper's baselines as trained: the columns that re-evaluate a
+                 # cell's checkpoints at another target are settings, not methods, and would
+                 # limit the average to the datasets that ran them.
+                 best_average("stack", list(_LOCO_BASELINES), _LOCO_NAMES))),
           arg=lambda dataset: f"{dataset},pomdp=true", notes=(_DATASET_NOTE,)),
     Table("arch-grid", "Architecture grid: hopper-medium POMDP, 2 x 3 x 3 module kinds (the "
           "paper's Table 5)",
