@@ -323,3 +323,21 @@ def test_the_pomdp_average_compares_methods_not_evaluation_settings():
     cells[("hopper-medium", "iql")] = _cell(50.0)
     cells[("walker2d-medium", "iql")] = _cell(40.0)
     assert claim.check(cells)[0] == "did not hold"
+
+
+def test_a_per_seed_variant_follows_its_per_seed_source_seed_by_seed():
+    table = next(t for t in rt.TABLES if t.name == "locomotion-mdp")
+    lines = rt.missing_commands("W", "/nonexistent", tables=[table],
+                                only_datasets=["walker2d-medium"])
+    dd = [line for line in lines if "/dd/" in line or "/dd_release_target/" in line]
+    assert len(dd) == 3  # DD's seed s, then its release-target evaluation of seed s
+    for seed, line in enumerate(dd):
+        train, evaluate = line.split(" && mkdir -p ")
+        assert train == ("dstacks run --config experiments/baselines.py:dd,walker2d-medium,"
+                         f"budget=cpu --config.seed={seed} --workdir "
+                         f"W/locomotion-mdp/walker2d-medium/dd/seed_{seed}")
+        assert "$s" not in evaluate and "for s in" not in evaluate
+        assert evaluate.endswith(f"--workdir W/locomotion-mdp/walker2d-medium/"
+                                 f"dd_release_target/seed_{seed}")
+    # The stack's variants evaluate its three seeds of one program: one line with it.
+    assert len([line for line in lines if "/stack_paper_target" in line]) == 1

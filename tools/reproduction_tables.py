@@ -29,7 +29,7 @@ import json
 import os
 import shutil
 import sys
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -607,9 +607,9 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
     """Shell commands that run every cell with fewer than MIN_SEEDS seeds in runs_dir, into
     work_root/<table>/ (then `--collect work_root`): one line per job that can run beside the
     others. A baseline column's seeds are separate lines. A column that evaluates another
-    column's checkpoints follows that column on its line unless work_root holds finished runs
-    of it, every seed with its checkpoints (committed runs keep none): the source is then
-    retrained, and its cell replaced when collected."""
+    column's checkpoints follows that column on its line (seed by seed when both run per seed)
+    unless work_root holds finished runs of it, every seed with its checkpoints (committed runs
+    keep none): the source is then retrained, and its cell replaced when collected."""
     lines = []
     for table in tables:
         if only_tables and table.name not in only_tables:
@@ -650,8 +650,18 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                 if not dependents:
                     lines.extend(_per_seed(command(by_key[key])))
                 else:
-                    lines.append(" && ".join(command(c) for c in [by_key[key], *dependents]))
+                    lines.extend(_chain(command(c) for c in [by_key[key], *dependents]))
     return lines
+
+
+def _chain(commands: Iterable[str]) -> list[str]:
+    """Commands that run one after the other: per seed when every one runs per seed (seed s of
+    a variant needs only seed s of its source), else one line."""
+    commands = list(commands)
+    runs = [_per_seed(c) for c in commands]
+    if all(len(r) == MIN_SEEDS for r in runs):
+        return [" && ".join(r[seed] for r in runs) for seed in range(MIN_SEEDS)]
+    return [" && ".join(commands)]
 
 
 def table_cells(table: Table, runs_dir: str) -> dict:
