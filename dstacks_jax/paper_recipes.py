@@ -14,13 +14,15 @@ inside the config argument because the strict experiment parser rejects extra to
 
     dstacks run --config experiments/locomotion.py:hopper-medium,budget=0.01
 
-The named budgets: `budget=paper` (= 1.0) and `budget=cpu`, a smaller model and run sized for
-one table cell on a 2-core CPU. The cpu budget's numbers (per Maze2D layout and for locomotion:
-plan horizon, train steps, dataset size; the CPU U-Net, number of diffusion levels and short-run
-optimiser) are the CPU_* constants below, read by experiments/maze2d.py and
-experiments/locomotion.py (the stack) and by experiments/baselines.py (the baselines' cpu budget),
-so every method of a CPU table trains the same number of steps on the same data at the same
-model-size class.
+The named budgets: `budget=paper` (= 1.0); `budget=cpu`, a smaller model and run sized for
+one table cell on a 2-core CPU; and `budget=gpu`, the cpu budget's models and data trained for
+GPU_STEPS_FACTOR times its optimiser steps, the larger budget the tables are rerun at on a GPU.
+The table budgets' numbers (per Maze2D layout and for locomotion: plan horizon, train steps,
+dataset size; the CPU U-Net, number of diffusion levels and short-run optimiser) are the CPU_*
+constants below (`table_cell`), read by experiments/maze2d.py, experiments/locomotion.py and
+experiments/arch_grid.py (the stack) and by experiments/baselines.py (the baselines' table
+budgets), so every method of a table trains the same number of steps on the same data at the
+same model-size class.
 """
 
 from __future__ import annotations
@@ -120,6 +122,7 @@ class CpuCell(NamedTuple):
     horizon: int
     train_steps: int
     dataset_steps: int
+    checkpoint_every: int = 0  # 0: one checkpoint, at the end
 
 
 def cpu_cell(env_name: str) -> CpuCell:
@@ -133,10 +136,31 @@ def cpu_cell(env_name: str) -> CpuCell:
     return CpuCell(LOCOMOTION_CPU_HORIZON, LOCOMOTION_CPU_TRAIN_STEPS, 0)
 
 
-def apply_cpu_train(train: ml_collections.ConfigDict, steps: int) -> None:
-    """budget=cpu's run on a stack `train` section, in place: `steps` steps of CPU_OPTIMIZER for
-    every module, one checkpoint at the end."""
-    train.update(dict(steps=steps, log_every=CPU_LOG_EVERY, checkpoint_every=steps,
+# budget=gpu: the cpu budget's models, plan horizons and datasets with this many times its
+# optimiser steps (locomotion 12,000; Maze2D 6,000 / 4,000 / 4,000). Only the run length grows,
+# so a table at both budgets shows what more training alone changes; the budget=cpu stack's
+# observation loss is still falling at its last step (its metrics.jsonl). (ours)
+GPU_STEPS_FACTOR = 4
+TABLE_BUDGETS = ("cpu", "gpu")
+
+
+def table_cell(env_name: str, budget: str = "cpu") -> CpuCell:
+    """The cell of `env_name` (as `cpu_cell`) at the table budget 'cpu' or 'gpu'."""
+    cell = cpu_cell(env_name)
+    if check_choice("budget", budget, TABLE_BUDGETS) == "gpu":
+        # A checkpoint at every cpu-cell length: a run cut short resumes from the last one.
+        cell = cell._replace(train_steps=cell.train_steps * GPU_STEPS_FACTOR,
+                             checkpoint_every=cell.train_steps)
+    return cell
+
+
+def apply_cpu_train(train: ml_collections.ConfigDict, steps: int,
+                    checkpoint_every: int = 0) -> None:
+    """A table budget's run on a stack `train` section, in place: `steps` steps of
+    CPU_OPTIMIZER for every module, a checkpoint every `checkpoint_every` steps (0: one, at the
+    end)."""
+    train.update(dict(steps=steps, log_every=CPU_LOG_EVERY,
+                      checkpoint_every=checkpoint_every or steps,
                       steps_per_call=CPU_STEPS_PER_CALL))
     for role in ("observation", "reward", "action"):
         train[role].update(CPU_OPTIMIZER)
@@ -153,10 +177,12 @@ LOCOMOTION_CPU_WARM_START_STEPS = 4
 def apply_locomotion_cpu_model(config: ml_collections.ConfigDict,
                                horizon: int = LOCOMOTION_CPU_HORIZON,
                                context: tuple[int, int] = LOCOMOTION_CPU_CONTEXT,
-                               steps: int = LOCOMOTION_CPU_TRAIN_STEPS) -> None:
+                               steps: int = LOCOMOTION_CPU_TRAIN_STEPS,
+                               checkpoint_every: int = 0) -> None:
     """budget=cpu on a paper locomotion `config` (`locomotion_config`), in place: CPU-sized
-    modules of every kind and role and the short run; the sampler's conditioning (guidance
-    weight, temperature) stays the paper's. MLP modules keep the paper's 2 x 512."""
+    modules of every kind and role and the short run (`apply_cpu_train`); the sampler's
+    conditioning (guidance weight, temperature) stays the paper's. MLP modules keep the paper's
+    2 x 512."""
     stack = config.stack
     for role in ("observation", "reward", "action"):
         stack[role].unet.update(CPU_UNET)
@@ -165,7 +191,7 @@ def apply_locomotion_cpu_model(config: ml_collections.ConfigDict,
     stack.observation.diffusion.warm_start_steps = LOCOMOTION_CPU_WARM_START_STEPS
     stack.update(dict(obs_horizon=horizon, context_history=context[0],
                       context_future=context[1]))
-    apply_cpu_train(config.train, steps)
+    apply_cpu_train(config.train, steps, checkpoint_every)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -223,14 +249,15 @@ def check_budget(budget: float) -> float:
 
 
 def paper_budget(text: str) -> float:
-    """A stack experiment's budget other than 'cpu': 'paper' -> 1.0; a number -> that fraction
-    of the paper's run (checked > 0)."""
+    """A stack experiment's budget other than the table budgets ('cpu', 'gpu'): 'paper' -> 1.0;
+    a number -> that fraction of the paper's run (checked > 0)."""
     if text == "paper":
         return 1.0
     try:
         return check_budget(float(text))
     except ValueError:
-        raise ValueError(f"budget: expected paper, cpu or a number > 0, got {text!r}") from None
+        raise ValueError(f"budget: expected paper, {', '.join(TABLE_BUDGETS)} or a number > 0, "
+                         f"got {text!r}") from None
 
 
 def parse_pomdp(text: str) -> bool | str:

@@ -4,15 +4,16 @@ kind, 2 x 3 x 3 = 18 stacks (the paper's Table 5).
     dstacks run --config experiments/arch_grid.py:diffusion,transformer,diffusion   # best, 58.2
     dstacks run --config experiments/arch_grid.py:transformer,mlp,mlp,budget=0.01
 
-Argument: '<observation>,<reward>,<action>[,budget=paper|cpu|<number>]', observation in
+Argument: '<observation>,<reward>,<action>[,budget=paper|cpu|gpu|<number>]', observation in
 {diffusion, transformer}, reward and action in {diffusion, transformer, mlp}; no argument = the
 paper's best (diffusion, transformer, diffusion). budget: paper (the default, = 1.0) or a number
 scales train.steps (2e6 at 1.0) and the log / checkpoint / EMA-start steps; cpu is the
 locomotion table's CPU cell (experiments/locomotion.py, budget=cpu) with these module kinds:
 every diffusion module a U-Net 32 x (1, 2, 4) with K = 20, every transformer of width 64 (2 + 2
 layers), MLPs the paper's 2 x 512, a plan of 32 steps over 8 past + 8 planned, 3,000 steps of
-Adam 1e-3. The grid's cells at that budget (3 seeds each, `--seeds 0,1,2`) form the table
-results/reproduction/arch-grid.md.
+Adam 1e-3; gpu the same trained paper_recipes.GPU_STEPS_FACTOR (4) times as many steps. The
+grid's cells at a table budget (3 seeds each, `--seeds 0,1,2`) form the table
+results/reproduction/arch-grid.md (arch-grid-gpu.md).
 
     dstacks run --config experiments/arch_grid.py:transformer,mlp,diffusion,budget=cpu --seeds 0,1,2
 
@@ -47,9 +48,11 @@ def get_config(arg: str = "diffusion,transformer,diffusion") -> ml_collections.C
     reward = paper_recipes.check_choice("reward", args["reward"], REWARD_KINDS)
     action = paper_recipes.check_choice("action", args["action"], ACTION_KINDS)
     kinds = dict(observation=observation, reward=reward, action=action)
-    if args["budget"] == "cpu":
+    if args["budget"] in paper_recipes.TABLE_BUDGETS:
         config = paper_recipes.locomotion_config("hopper", "medium", pomdp=True, **kinds)
-        paper_recipes.apply_locomotion_cpu_model(config)
+        cell = paper_recipes.table_cell("hopper", args["budget"])
+        paper_recipes.apply_locomotion_cpu_model(config, steps=cell.train_steps,
+                                                 checkpoint_every=cell.checkpoint_every)
         return config
     return paper_recipes.locomotion_config("hopper", "medium", pomdp=True,
                                            budget=paper_recipes.paper_budget(args["budget"]),

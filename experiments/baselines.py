@@ -7,7 +7,7 @@ Decision Diffuser / Diffuser where their modules are installed), one method per 
     dstacks run --config experiments/baselines.py:dd,maze2d-medium,budget=cpu --config.seed=1
     dstacks run --config experiments/baselines.py:bc,maze2d-umaze,budget=smoke
 
-Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>|cpu|smoke]'.
+Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>|cpu|gpu|smoke]'.
   method: bc | dt | iql | cql | dd | diffuser (a method whose module is absent is reported as
     not registered).
   dataset: hopper / walker2d / halfcheetah x medium / medium-replay / medium-expert, or
@@ -37,6 +37,8 @@ Argument: '<method>,<dataset>[,pomdp=false|true|<preset>][,budget=1.0|<fraction>
       10 sampled actions x 3 sources per state), DT about 1.7 (64 windows of 60 tokens, width
       128: about 14 GFLOP a step, more than its parameter count suggests), so a 3-seed CQL
       cell takes about an hour and a DT cell about 1.5 hours there.
+    gpu: the larger table budget, as cpu with the stack's budget=gpu cell: the same networks
+      and data, paper_recipes.GPU_STEPS_FACTOR (4) times the optimiser steps.
     smoke: tiny networks and a few hundred to a few thousand steps (recipes.SMOKE) on a
       100k-step Maze2D dataset: a pipeline check, not for scores.
 
@@ -103,8 +105,8 @@ def _maze_data(dataset: str, budget: str) -> ml_collections.ConfigDict:
     maze = dataset.split("-", 1)[1]
     if budget == "smoke":
         num_steps = recipes.SMOKE_MAZE2D_DATASET_STEPS
-    elif budget == "cpu":  # the stack's cpu cell's file (experiments/maze2d.py)
-        num_steps = paper_recipes.cpu_cell(dataset).dataset_steps
+    elif budget in paper_recipes.TABLE_BUDGETS:  # the stack's cell's file (experiments/maze2d.py)
+        num_steps = paper_recipes.table_cell(dataset, budget).dataset_steps
     else:
         fraction = paper_recipes.check_budget(float(budget))
         full = paper_recipes.MAZE2D_DATASET_STEPS[maze]

@@ -9,7 +9,7 @@ ablation).
     dstacks run --config experiments/locomotion.py:hopper-medium-expert,pomdp=first2_velocity
     dstacks run --config experiments/locomotion.py:halfcheetah-medium-replay,ordering=rsa
 
-Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number>]
+Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|gpu|<number>]
 [,ordering=sra|rsa][,target=data|paper]'.
   pomdp: true hides the last two velocity dims (hopper 11 -> 9 observation dims, walker2d and
     halfcheetah 17 -> 15), as the main POMDP table; a preset name (last2_velocity,
@@ -18,7 +18,8 @@ Argument: '<env>-<dataset>[,pomdp=false|true|<preset>][,budget=paper|cpu|<number
   budget: paper (the default, = 1.0) is the paper's model and run length; a number scales
     train.steps (2e6 at 1.0) and the log / checkpoint / EMA-start steps, the model kept (0.01 is
     a 20k-step run); cpu is a smaller model and run sized for one table cell (3 training seeds in
-    one program, 15 evaluation episodes each) on a 2-core CPU, below.
+    one program, 15 evaluation episodes each) on a 2-core CPU, below; gpu is the cpu budget
+    trained paper_recipes.GPU_STEPS_FACTOR (4) times as many steps, 12,000, for GPU tables.
   ordering: sra (the default, the paper's) models observations, then rewards, then actions; rsa
     (the appendix's ordering ablation, on halfcheetah-medium-replay) plans the rewards first
     from the real history and the target return, then the observations conditioned on them
@@ -73,16 +74,19 @@ def get_config(arg: str = "hopper-medium") -> ml_collections.ConfigDict:
     env, dataset = paper_recipes.split_dataset_name(args["dataset"])
     pomdp = paper_recipes.parse_pomdp(args["pomdp"])
     options = dict(ordering=args["ordering"], target=args["target"])
-    if args["budget"] == "cpu":
-        return cpu_config(env, dataset, pomdp=pomdp, **options)
+    if args["budget"] in paper_recipes.TABLE_BUDGETS:
+        return cpu_config(env, dataset, pomdp=pomdp, budget=args["budget"], **options)
     return paper_recipes.locomotion_config(env, dataset, pomdp=pomdp,
                                            budget=paper_recipes.paper_budget(args["budget"]),
                                            **options)
 
 
-def cpu_config(env: str, dataset: str, pomdp: bool | str = False,
+def cpu_config(env: str, dataset: str, pomdp: bool | str = False, budget: str = "cpu",
                **stack_options) -> ml_collections.ConfigDict:
-    """budget=cpu: the paper's experiment with a CPU-sized model and run."""
+    """budget=cpu: the paper's experiment with a CPU-sized model and run; budget=gpu: the same
+    model trained longer (paper_recipes.table_cell)."""
     config = paper_recipes.locomotion_config(env, dataset, pomdp=pomdp, **stack_options)
-    paper_recipes.apply_locomotion_cpu_model(config, CPU_HORIZON, CPU_CONTEXT, CPU_TRAIN_STEPS)
+    cell = paper_recipes.table_cell(env, budget)
+    paper_recipes.apply_locomotion_cpu_model(config, CPU_HORIZON, CPU_CONTEXT, cell.train_steps,
+                                             cell.checkpoint_every)
     return config

@@ -5,13 +5,14 @@
     dstacks run --config experiments/maze2d.py:umaze,budget=cpu --seeds 0,1,2   # a CPU cell
     dstacks run --config experiments/maze2d.py:large,budget=0.01        # short run
 
-Argument: '<maze>[,multi_goal=false|true][,budget=paper|cpu|<number>]'.
+Argument: '<maze>[,multi_goal=false|true][,budget=paper|cpu|gpu|<number>]'.
   multi_goal: false evaluates on D4RL's fixed target; true draws a goal at every reset.
   budget: paper (the default, = 1.0) is the paper's model and run length; a number scales
     train.steps (2e6 at 1.0), the log / checkpoint / EMA-start steps and the size of the
     generated dataset (D4RL's 1M / 2M / 4M steps x budget, at least 20_000), the model kept;
     cpu is a smaller model and run sized for one table cell (3 training seeds in one program,
-    15 evaluation episodes each) on a 2-core CPU, below.
+    15 evaluation episodes each) on a 2-core CPU, below; gpu is the cpu budget trained
+    paper_recipes.GPU_STEPS_FACTOR (4) times as many steps on the same dataset, for GPU tables.
 
 Stack (paper): diffusion observation module (U-Net 128 x (1, 4, 8), K = 200, warm-started
 replanning) planning (x, y, vx, vy) over 180 / 256 / 300 steps with the goal (x, y) inpainted at
@@ -62,22 +63,25 @@ CPU_MINUTES = {"umaze": 10, "medium": 12, "large": 17}
 def get_config(arg: str = "umaze") -> ml_collections.ConfigDict:
     args = paper_recipes.parse_arg(arg, ("maze",), {"multi_goal": False, "budget": "paper"})
     maze, budget = args["maze"], args["budget"]
-    if budget == "cpu":
-        return cpu_config(maze, multi_goal=args["multi_goal"])
+    if budget in paper_recipes.TABLE_BUDGETS:
+        return cpu_config(maze, multi_goal=args["multi_goal"], budget=budget)
     return paper_recipes.maze2d_config(maze, multi_goal=args["multi_goal"],
                                        budget=paper_recipes.paper_budget(budget))
 
 
-def cpu_config(maze: str, multi_goal: bool = False, **env_options) -> ml_collections.ConfigDict:
-    """budget=cpu: the paper's experiment with the quickstart's model and a CPU-sized run."""
+def cpu_config(maze: str, multi_goal: bool = False, budget: str = "cpu",
+               **env_options) -> ml_collections.ConfigDict:
+    """budget=cpu: the paper's experiment with the quickstart's model and a CPU-sized run;
+    budget=gpu: the same model and dataset trained longer (paper_recipes.table_cell)."""
     config = paper_recipes.maze2d_config(maze, multi_goal=multi_goal, **env_options)
-    cell = paper_recipes.cpu_cell(f"maze2d-{maze}")
-    apply_cpu_model(config, cell.horizon, cell.train_steps)
+    cell = paper_recipes.table_cell(f"maze2d-{maze}", budget)
+    apply_cpu_model(config, cell.horizon, cell.train_steps, cell.checkpoint_every)
     config.data.num_steps = cell.dataset_steps
     return config
 
 
-def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, steps: int) -> None:
+def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, steps: int,
+                    checkpoint_every: int = 0) -> None:
     """The quickstart's U-Net, transformers and optimiser (experiments/quickstart.py) on
     `config`, in place, with transformer reward and action modules (the paper's)."""
     unet = paper_recipes.CPU_UNET
@@ -97,4 +101,4 @@ def apply_cpu_model(config: ml_collections.ConfigDict, horizon: int, steps: int)
     stack.action.transformer.transition_tokens = True
     stack.update(dict(obs_horizon=horizon, context_history=4, context_future=4,
                       progressive_goal_rate=0.1, goal_rest_dims=(2, 3), goal_hold_radius=0.5))
-    paper_recipes.apply_cpu_train(config.train, steps)
+    paper_recipes.apply_cpu_train(config.train, steps, checkpoint_every)

@@ -172,23 +172,26 @@ def _optimizer_fields(cfg) -> list[str]:
     return [f.name for f in dataclasses.fields(cfg) if f.name.endswith("_optimizer")]
 
 
+@pytest.mark.parametrize("budget", ["cpu", "gpu"])
 @pytest.mark.parametrize("dataset", sorted(STACK_EXPERIMENTS))
-def test_cpu_budget_is_the_stack_cells_training_budget(dataset):
-    """budget=cpu trains every method as long as the stack's budget=cpu cell of the dataset, on
+def test_table_budget_is_the_stack_cells_training_budget(dataset, budget):
+    """budget=cpu (gpu) trains every method as long as the stack's budget=cpu (gpu) cell of the
+    dataset, on
     the same data (the same generated Maze2D file), with the same evaluation; dd and diffuser
     also take its U-Net, levels, plan horizon and short-run optimiser; the cheap methods keep
     their papers' networks."""
     from dstacks_jax.baselines.runner import parse_baseline
 
     name, arg = STACK_EXPERIMENTS[dataset]
-    stack = load_experiment_config(f"{os.path.join(ROOT, 'experiments', name)}:{arg},budget=cpu")
+    stack = load_experiment_config(f"{os.path.join(ROOT, 'experiments', name)}:{arg},"
+                                   f"budget={budget}")
     stack_obs, stack_opt = stack.stack.observation, stack.train.observation
     if dataset == "maze2d-medium":  # the stack cell's numbers (experiments/maze2d.py)
         assert (stack.train.steps, stack.data.num_steps, stack.stack.obs_horizon) == (
-            1000, 200_000, 192)
+            {"cpu": 1000, "gpu": 4000}[budget], 200_000, 192)
     stack_data = {k: v for k, v in stack.data.to_dict().items() if k != "normalizer"}
     for method in ALL_METHODS:
-        config = load_experiment_config(f"{BASELINES}:{method},{dataset},budget=cpu")
+        config = load_experiment_config(f"{BASELINES}:{method},{dataset},budget={budget}")
         experiment, _, cfg = parse_baseline(config)
         assert experiment.train.steps == stack.train.steps, method
         data = {k: v for k, v in config.data.to_dict().items() if k != "normalizer"}
@@ -212,7 +215,7 @@ def test_cpu_budget_is_the_stack_cells_training_budget(dataset):
             network = ("hidden", "num_layers", "context_length") if method == "dt" else (
                 "hidden_sizes",)
             assert [getattr(cfg, f) for f in network] == [getattr(paper, f) for f in network]
-    dt = parse_baseline(load_experiment_config(f"{BASELINES}:dt,{dataset},budget=cpu"))[2]
+    dt = parse_baseline(load_experiment_config(f"{BASELINES}:dt,{dataset},budget={budget}"))[2]
     assert dt.warmup_steps == stack.train.steps // 10  # the paper's 10k of 1e5 steps
 
 
@@ -231,6 +234,6 @@ def test_smoke_budget_keeps_the_pipeline_check_and_bad_budgets_fail():
             assert (cfg.hidden, cfg.num_layers) == (32, 1)
         else:
             assert tuple(cfg.hidden_sizes) == (64, 64)
-    for budget in ("gpu", "0", "-1", "paper"):
-        with pytest.raises(ValueError, match=r"budget: expected smoke / cpu or a number > 0"):
+    for budget in ("tpu", "0", "-1", "paper"):
+        with pytest.raises(ValueError, match=r"budget: expected smoke / cpu / gpu or a number > 0"):
             load_experiment_config(f"{BASELINES}:bc,maze2d-umaze,budget={budget}")

@@ -234,11 +234,32 @@ def test_named_budgets():
     assert cpu.env.pomdp == "last2_velocity"
 
 
+@pytest.mark.parametrize("name,arg", [
+    ("maze2d", "umaze"), ("maze2d", "medium"), ("maze2d", "large,multi_goal=true"),
+    ("locomotion", "walker2d-medium,pomdp=true"), ("locomotion", "hopper-medium,ordering=rsa"),
+    ("arch_grid", "transformer,mlp,diffusion")])
+def test_gpu_budget_is_the_cpu_budget_trained_longer(name, arg):
+    """budget=gpu changes only the run length: GPU_STEPS_FACTOR x the cpu cell's optimiser steps,
+    with a checkpoint at every cpu-cell length so that a cut run resumes."""
+    from dstacks_jax import paper_recipes
+
+    cpu = get_config(name, f"{arg},budget=cpu").to_dict()
+    gpu = get_config(name, f"{arg},budget=gpu").to_dict()
+    assert gpu["train"]["steps"] == paper_recipes.GPU_STEPS_FACTOR * cpu["train"]["steps"] == \
+        4 * cpu["train"]["steps"]
+    assert gpu["train"]["checkpoint_every"] == cpu["train"]["steps"] == \
+        cpu["train"]["checkpoint_every"]
+    for config in (cpu, gpu):
+        del config["train"]["steps"], config["train"]["checkpoint_every"]
+    assert gpu == cpu
+    parse_experiment(get_config(name, f"{arg},budget=gpu"))  # a valid experiment
+
+
 @pytest.mark.parametrize("name,arg,needle", [
     ("locomotion", "hopper-easy", "dataset"),
     ("locomotion", "hopper-medium,budget=0", "budget"),
     ("locomotion", "hopper-medium,budget=abc", "budget"),
-    ("maze2d", "umaze,budget=gpu", "budget"),
+    ("maze2d", "umaze,budget=tpu", "budget"),
     ("locomotion", "hopper-medium,pomdp=last3", "pomdp"),
     ("locomotion", "hopper-medium,stepz=3", "stepz"),
     ("locomotion", "halfcheetah-medium-replay,ordering=ars", "ordering"),
@@ -247,7 +268,7 @@ def test_named_budgets():
     ("arch_grid", "diffusion,transformer,gan", "action"),
     ("arch_grid", "mlp,transformer,mlp", "observation"),
     ("arch_grid", "diffusion,transformer,mlp,mlp", "positional"),
-    ("arch_grid", "diffusion,transformer,mlp,budget=gpu", "budget"),
+    ("arch_grid", "diffusion,transformer,mlp,budget=tpu", "budget"),
     ("compositional", "rotate45,dense", "action"),
     ("compositional", "reflect_x,shaped", "reward"),
 ])

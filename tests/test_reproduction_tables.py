@@ -203,9 +203,9 @@ def test_the_ordering_ablation_compares_the_papers_order_with_rewards_first():
 
 def test_goal_schedule_variants_evaluate_copies_of_the_stack_cell():
     maze = next(t for t in rt.TABLES if t.name == "maze2d")
-    commands = {c.key: c.command for c in maze.columns}
+    columns = {c.key: c for c in maze.columns}
     for key in ("stack_progressive_only", "stack_no_goal_schedule"):
-        command = commands[key].format(dataset="maze2d-medium", arg="medium", root="W")
+        command = maze.command(columns[key], "maze2d-medium", "W")
         assert "cp -r W/maze2d-medium/stack/seed_$s/checkpoints" in command
         assert "dstacks evaluate" in command and "dstacks run" not in command
         assert command.endswith(f"--workdir W/maze2d-medium/{key}")
@@ -296,7 +296,7 @@ def test_the_architecture_grid_claims_and_its_grid_view():
 def test_the_architecture_grid_commands_name_their_module_kinds():
     table = next(t for t in rt.TABLES if t.name == "arch-grid")
     column = next(c for c in table.columns if c.key == "transformer_mlp_diffusion")
-    assert column.command.format(dataset="hopper-medium", arg="", root="W") == (
+    assert table.command(column, "hopper-medium", "W") == (
         "dstacks run --config experiments/arch_grid.py:transformer,mlp,diffusion,budget=cpu "
         "--seeds 0,1,2 --workdir W/hopper-medium/transformer_mlp_diffusion")
 
@@ -341,3 +341,25 @@ def test_a_per_seed_variant_follows_its_per_seed_source_seed_by_seed():
                                  f"dd_release_target/seed_{seed}")
     # The stack's variants evaluate its three seeds of one program: one line with it.
     assert len([line for line in lines if "/stack_paper_target" in line]) == 1
+
+
+def test_every_table_has_a_gpu_budget_twin_that_differs_only_in_budget():
+    from dstacks_jax import paper_recipes
+
+    assert rt.GPU_STEPS_FACTOR == paper_recipes.GPU_STEPS_FACTOR
+    by_name = {t.name: t for t in rt.TABLES}
+    for table in rt.CPU_TABLES:
+        twin = by_name[f"{table.name}-gpu"]
+        assert (twin.datasets, twin.columns, twin.claims) == (
+            table.datasets, table.columns, table.claims)
+        for dataset in table.datasets:
+            for column in table.columns:
+                cpu = table.command(column, dataset, "W")
+                gpu = twin.command(column, dataset, "W")
+                assert "budget=cpu" in cpu and "budget=gpu" not in cpu
+                assert gpu == cpu.replace("budget=cpu", "budget=gpu")
+    # Its cells go to their own folders, so collecting one budget never replaces the other's.
+    lines = rt.missing_commands("W", "/nonexistent", only_tables=("maze2d-gpu",),
+                                only_datasets=("maze2d-umaze",))
+    assert lines and all("W/maze2d-gpu/maze2d-umaze/" in line and "budget=gpu" in line
+                         and "budget=cpu" not in line for line in lines)

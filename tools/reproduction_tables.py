@@ -74,6 +74,16 @@ class Table:
     checks: tuple[Claim, ...] = ()
     # Extra markdown lines after the main table, from the cells (e.g. a grid layout).
     view: Callable[[dict], list[str]] | None = None
+    # What ARG stands for in the table's commands section.
+    arg_help: str = ""
+    # The experiment files' table budget every command of the table runs at (budget=...).
+    budget_name: str = "cpu"
+
+    def command(self, column: Column, dataset: str, root: str) -> str:
+        """`column`'s command for one dataset of this table, into `root`."""
+        arg = "ARG" if dataset == "DATASET" else self.arg(dataset)
+        return column.command.format(dataset=dataset, arg=arg, root=root,
+                                     budget=self.budget_name)
 
 
 def _fmt(cell: dict | None) -> str:
@@ -229,7 +239,8 @@ def _evaluate_variant(key: str, overrides: str) -> str:
     source, target = "{root}/{dataset}/stack_mlp/seed_$s", "{root}/{dataset}/" + key + "/seed_$s"
     return (f"for s in 0 1 2; do mkdir -p {target} && cp -r {source}/checkpoints "
             f"{source}/config.json {source}/metrics.jsonl {source}/data.json {target}/ && "
-            "dstacks evaluate --config experiments/maze2d.py:{arg},budget=cpu --config.seed=$s "
+            "dstacks evaluate --config experiments/maze2d.py:{arg},budget={budget} "
+            "--config.seed=$s "
             f"{MLP_KIND} {overrides} --workdir {target}; done")
 
 
@@ -239,13 +250,13 @@ def _evaluate_stack_variant(key: str, overrides: str) -> str:
     source, target = "{root}/{dataset}/stack/seed_$s", "{root}/{dataset}/" + key + "/seed_$s"
     return (f"for s in 0 1 2; do mkdir -p {target} && cp -r {source}/checkpoints "
             f"{source}/config.json {source}/metrics.jsonl {source}/data.json {target}/; done && "
-            "dstacks evaluate --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+            "dstacks evaluate --config experiments/maze2d.py:{arg},budget={budget} --seeds 0,1,2 "
             f"{overrides} --workdir {{root}}/{{dataset}}/{key}")
 
 
 MAZE2D_COLUMNS = (
     Column("stack", "DS (progressive + goal hold)",
-           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+           "dstacks run --config experiments/maze2d.py:{arg},budget={budget} --seeds 0,1,2 "
            "--workdir {root}/{dataset}/stack"),
     # The goal-schedule variants evaluate the stack column's checkpoints: the schedule and the
     # goal hold are planner settings, and training does not read them.
@@ -260,7 +271,7 @@ MAZE2D_COLUMNS = (
     # module and progressive conditioning at 0.5 goal positions per env step. The goal-schedule
     # variants evaluate the same checkpoints (the schedule is a planner setting).
     Column("stack_mlp", "DS, MLP action (progressive 0.5 + goal hold)",
-           "dstacks run --config experiments/maze2d.py:{arg},budget=cpu --seeds 0,1,2 "
+           "dstacks run --config experiments/maze2d.py:{arg},budget={budget} --seeds 0,1,2 "
            f"{MLP_ACTION} --workdir {{root}}/{{dataset}}/stack_mlp"),
     Column("stack_mlp_progressive_only", "DS, MLP action (progressive 0.5)",
            _evaluate_variant("stack_mlp_progressive_only",
@@ -271,17 +282,19 @@ MAZE2D_COLUMNS = (
                              "--config.stack.progressive_goal_rate=0.0 "
                              "--config.stack.goal_hold_radius=0.0")),
     Column("dd", "DD", "for s in 0 1 2; do dstacks run --config experiments/baselines.py:dd,"
-           "{dataset},budget=cpu --config.seed=$s --workdir {root}/{dataset}/dd/seed_$s; done"),
+           "{dataset},budget={budget} --config.seed=$s --workdir {root}/{dataset}/dd/seed_$s; "
+           "done"),
     Column("diffuser", "Diffuser", "for s in 0 1 2; do dstacks run --config "
-           "experiments/baselines.py:diffuser,{dataset},budget=cpu --config.seed=$s "
+           "experiments/baselines.py:diffuser,{dataset},budget={budget} --config.seed=$s "
            "--workdir {root}/{dataset}/diffuser/seed_$s; done"),
     Column("bc", "BC", "for s in 0 1 2; do dstacks run --config experiments/baselines.py:bc,"
-           "{dataset},budget=cpu --config.seed=$s --workdir {root}/{dataset}/bc/seed_$s; done"),
+           "{dataset},budget={budget} --config.seed=$s --workdir {root}/{dataset}/bc/seed_$s; "
+           "done"),
 )
 _MAZE_NAMES = {c.key: c.label for c in MAZE2D_COLUMNS}
 
 LOCOMOTION_COLUMNS = (
-    Column("stack", "DS", "dstacks run --config experiments/locomotion.py:{arg},budget=cpu "
+    Column("stack", "DS", "dstacks run --config experiments/locomotion.py:{arg},budget={budget} "
            "--seeds 0,1,2 --workdir {root}/{dataset}/stack"),
     # The same checkpoints conditioned on the paper's target return (a planner setting).
     Column("stack_paper_target", "DS (the paper's target return)",
@@ -289,17 +302,18 @@ LOCOMOTION_COLUMNS = (
            "{root}/{dataset}/stack/seed_$s/checkpoints {root}/{dataset}/stack/seed_$s/config.json "
            "{root}/{dataset}/stack/seed_$s/metrics.jsonl {root}/{dataset}/stack_paper_target/"
            "seed_$s/; done && dstacks evaluate --config experiments/locomotion.py:{arg},"
-           "budget=cpu,target=paper --seeds 0,1,2 --workdir {root}/{dataset}/stack_paper_target"),
+           "budget={budget},target=paper --seeds 0,1,2 --workdir "
+           "{root}/{dataset}/stack_paper_target"),
     Column("stack_no_reward", "DS (no reward module)",
-           "dstacks run --config experiments/locomotion.py:{arg},budget=cpu --seeds 0,1,2 "
+           "dstacks run --config experiments/locomotion.py:{arg},budget={budget} --seeds 0,1,2 "
            "--config.stack.use_reward=false --workdir {root}/{dataset}/stack_no_reward"),
     # The appendix's modelling-order ablation: rewards planned before the observations.
     Column("stack_rsa", "DS (ordering R, S, A)",
-           "dstacks run --config experiments/locomotion.py:{arg},budget=cpu,ordering=rsa "
+           "dstacks run --config experiments/locomotion.py:{arg},budget={budget},ordering=rsa "
            "--seeds 0,1,2 --workdir {root}/{dataset}/stack_rsa"),
 )
 _LOCO_BASELINES = {m: Column(m, report.BASELINE_NAMES[m], f"for s in 0 1 2; do dstacks run "
-                             f"--config experiments/baselines.py:{m},{{arg}},budget=cpu "
+                             f"--config experiments/baselines.py:{m},{{arg}},budget={{budget}} "
                              f"--config.seed=$s --workdir {{root}}/{{dataset}}/{m}/seed_$s; done")
                    for m in ("dd", "diffuser", "dt", "iql", "cql", "bc")}
 LOCOMOTION_COLUMNS += (
@@ -310,7 +324,7 @@ LOCOMOTION_COLUMNS += (
            "{root}/{dataset}/dd/seed_$s/checkpoints {root}/{dataset}/dd/seed_$s/config.json "
            "{root}/{dataset}/dd/seed_$s/data.json {root}/{dataset}/dd/seed_$s/metrics.jsonl "
            "{root}/{dataset}/dd_release_target/seed_$s/ && dstacks evaluate --config "
-           "experiments/baselines.py:dd,{arg},budget=cpu --config.seed=$s "
+           "experiments/baselines.py:dd,{arg},budget={budget} --config.seed=$s "
            "--config.method_config.target_return=0.9 "
            "--config.method_config.target_return_from_data=False "
            "--workdir {root}/{dataset}/dd_release_target/seed_$s; done"),
@@ -343,8 +357,8 @@ def grid_key(observation: str, reward: str, action: str) -> str:
 
 GRID_COLUMNS = tuple(
     Column(grid_key(o, r, a), f"{o} / {r} / {a}",
-           f"dstacks run --config experiments/arch_grid.py:{o},{r},{a},budget=cpu --seeds 0,1,2 "
-           f"--workdir {{root}}/{{dataset}}/{grid_key(o, r, a)}")
+           f"dstacks run --config experiments/arch_grid.py:{o},{r},{a},budget={{budget}} "
+           f"--seeds 0,1,2 --workdir {{root}}/{{dataset}}/{grid_key(o, r, a)}")
     for o in GRID_OBSERVATION_KINDS for r in GRID_REWARD_KINDS for a in GRID_ACTION_KINDS)
 _GRID_NAMES = {c.key: c.label for c in GRID_COLUMNS}
 _GRID_PURE = {kind: grid_key(kind, kind, kind) for kind in ("diffusion", "transformer")}
@@ -418,7 +432,7 @@ TABLES = (
                                 _MAZE_NAMES)),
            Claim("goal hold (ours) removes the Maze2D detour (MLP action module)",
                  removes_detour("stack_mlp", "stack_mlp_no_goal_schedule", _MAZE_NAMES))),
-          arg=lambda dataset: dataset.split("-", 1)[1],
+          arg=lambda dataset: dataset.split("-", 1)[1], arg_help="umaze, medium, large",
           notes=("BC here has the table's 1,500 optimiser steps; its recipe runs 1M, and at the "
                  "stack's wall time (hundreds of thousands of steps) it scores far higher "
                  "(`dstacks_jax.baselines.compare`, the quickstart's comparison).",
@@ -441,7 +455,7 @@ TABLES = (
                                                             _LOCO_NAMES)),
            Claim("ordering S, R, A is at least R, S, A",
                  average_at_least("stack", "stack_rsa", _LOCO_NAMES))),
-          arg=lambda dataset: dataset,
+          arg=lambda dataset: dataset, arg_help="the dataset name",
           notes=("BC, IQL and CQL train for the table's optimiser steps; their papers' recipes "
                  "run 1M. An episode's length is in its eval.json: a policy that stands still "
                  "lasts all 1,000 steps and collects only hopper's alive bonus.",
@@ -483,7 +497,8 @@ TABLES = (
                  # cell's checkpoints at another target are settings, not methods, and would
                  # limit the average to the datasets that ran them.
                  best_average("stack", list(_LOCO_BASELINES), _LOCO_NAMES))),
-          arg=lambda dataset: f"{dataset},pomdp=true", notes=(_DATASET_NOTE,)),
+          arg=lambda dataset: f"{dataset},pomdp=true", notes=(_DATASET_NOTE,),
+          arg_help="the dataset name followed by ,pomdp=true"),
     Table("arch-grid", "Architecture grid: hopper-medium POMDP, 2 x 3 x 3 module kinds (the "
           "paper's Table 5)",
           "budget=cpu of experiments/arch_grid.py for every combination: the locomotion table's "
@@ -495,7 +510,7 @@ TABLES = (
           (Claim("a mixed stack beats both single-kind stacks (the paper's best: diffusion / "
                  "transformer / diffusion)", hybrid_beats_pure),
            Claim("MLP action modules are outperformed by generative ones", mlp_actions_trail)),
-          arg=lambda dataset: dataset,
+          arg=lambda dataset: dataset, arg_help="unused: each column names its module kinds",
           notes=("diffusion / transformer / transformer is the locomotion-pomdp table's DS "
                  "configuration on hopper-medium (the same config; each table runs its own).",
                  "Each cell trains its three modules together. The paper trains 2 + 3 + 3 "
@@ -504,6 +519,27 @@ TABLES = (
                  _DATASET_NOTE),
           view=grid_view),
 )
+
+# The tables' larger budget: the experiment files' budget=gpu trains every method of a table
+# GPU_STEPS_FACTOR times budget=cpu's optimiser steps with the same models and data
+# (dstacks_jax.paper_recipes; a test checks the two agree, so this tool need not import jax).
+GPU_STEPS_FACTOR = 4
+
+
+def at_gpu_budget(table: Table) -> Table:
+    """`table` at budget=gpu: the same datasets, columns and claims, into its own run folder
+    and files (<name>-gpu), so that the two budgets stand side by side."""
+    return dataclasses.replace(
+        table, name=f"{table.name}-gpu", title=f"{table.title}, budget=gpu",
+        budget=(f"budget=gpu: the {table.name} table's budget ({table.budget}) with every "
+                f"method trained {GPU_STEPS_FACTOR} x as many optimiser steps"),
+        notes=(f"The same table at budget=cpu: {table.name}.md; only the run length differs.",
+               *(note for note in table.notes if note is _DATASET_NOTE)),
+        budget_name="gpu")
+
+
+CPU_TABLES = TABLES
+TABLES = CPU_TABLES + tuple(at_gpu_budget(table) for table in CPU_TABLES)
 
 
 def _run_devices(cell_dir: str, seeds: Sequence[str]) -> list[str]:
@@ -545,8 +581,7 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
                         path = os.path.join(source, seed, name)
                         if os.path.exists(path):
                             shutil.copy2(path, os.path.join(target, seed, name))
-                command = column.command.format(dataset=dataset, arg=table.arg(dataset),
-                                                root=f"WORK/{table.name}")
+                command = table.command(column, dataset, f"WORK/{table.name}")
                 with open(os.path.join(target, CELL_FILE), "w") as f:
                     json.dump({"command": command, "seeds": seeds,
                                "collected_utc": datetime.datetime.now(datetime.timezone.utc)
@@ -620,8 +655,7 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                 continue
 
             def command(column: Column) -> str:
-                return column.command.format(dataset=dataset, arg=table.arg(dataset),
-                                             root=os.path.join(work_root, table.name))
+                return table.command(column, dataset, os.path.join(work_root, table.name))
 
             def missing(column: Column) -> bool:
                 return len(finished_seeds(os.path.join(runs_dir, table.name, dataset,
@@ -798,14 +832,10 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
     lines += ["", "## Commands", "",
               "Each cell, with WORK a scratch folder (then `--collect WORK`):", "", "```bash"]
     for c in table.columns:
-        lines.append(c.command.format(dataset="DATASET", arg="ARG",
-                                      root=f"WORK/{table.name}"))
+        lines.append(table.command(c, "DATASET", f"WORK/{table.name}"))
     lines += ["```", "",
               "DATASET is the row's name; ARG is the experiment file's argument for it"
-              + {"maze2d": " (umaze, medium, large)", "locomotion-mdp": " (the dataset name)",
-                 "locomotion-pomdp": " (the dataset name followed by ,pomdp=true)",
-                 "arch-grid": " (unused: each column names its module kinds)"}
-              .get(table.name, "") + ".", ""]
+              + (f" ({table.arg_help})" if table.arg_help else "") + ".", ""]
     record = {"table": table.name, "title": table.title, "budget": table.budget,
               "cells": [dict(column=k, **v) for (_, k), v in sorted(cells.items())],
               "claims": [{"claim": t, "status": s, "evidence": w} for t, s, w in claims],

@@ -133,10 +133,11 @@ TRAIN_STEPS = 1_000_000  # release n_train_steps
 SMOKE_TRAIN_STEPS = 200
 
 
-def cpu_budget(values: dict, env_name: str) -> dict:
-    """budget=cpu (recipes.py): the stack's CPU U-Net, K = 20, plan horizon and short-run
+def cpu_budget(values: dict, env_name: str, steps: int) -> dict:
+    """The table budgets (recipes.py): the stack's CPU U-Net, K = 20, plan horizon and short-run
     optimiser for both networks; DD's epsilon prediction, guidance, low-temperature sampling,
     inverse dynamics and batch stay."""
+    del steps  # the short-run optimiser holds at every table budget
     return cpu_budget_overrides(values, env_name, ("diffusion_optimizer", "inverse_optimizer"))
 
 

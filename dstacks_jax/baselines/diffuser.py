@@ -158,11 +158,12 @@ TRAIN_STEPS = 1_000_000  # release n_train_steps of the diffusion (Maze2D 2e6; t
 SMOKE_TRAIN_STEPS = 200
 
 
-def cpu_budget(values: dict, env_name: str) -> dict:
-    """budget=cpu (recipes.py): the stack's CPU U-Net, K = 20 (also on Maze2D, where the release
-    has 64 / 256), plan horizon and short-run optimiser for the diffusion and the value; x0
-    prediction, inpainting, value guidance (scale, steps, 64 plans per decision) and, on Maze2D,
-    the plan followed by the waypoint controller stay Diffuser's."""
+def cpu_budget(values: dict, env_name: str, steps: int) -> dict:
+    """The table budgets (recipes.py): the stack's CPU U-Net, K = 20 (also on Maze2D, where the
+    release has 64 / 256), plan horizon and short-run optimiser for the diffusion and the value;
+    x0 prediction, inpainting, value guidance (scale, steps, 64 plans per decision) and, on
+    Maze2D, the plan followed by the waypoint controller stay Diffuser's."""
+    del steps  # the short-run optimiser holds at every table budget
     return cpu_budget_overrides(values, env_name, ("diffusion_optimizer", "value_optimizer"))
 
 
