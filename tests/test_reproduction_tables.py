@@ -363,3 +363,26 @@ def test_every_table_has_a_gpu_budget_twin_that_differs_only_in_budget():
                                 only_datasets=("maze2d-umaze",))
     assert lines and all("W/maze2d-gpu/maze2d-umaze/" in line and "budget=gpu" in line
                          and "budget=cpu" not in line for line in lines)
+
+
+def test_the_multi_goal_table_evaluates_every_method_on_drawn_goals_and_rejects_other_runs(
+        tmp_path):
+    table = next(t for t in rt.TABLES if t.name == "maze2d-multigoal")
+    assert [c.key for c in table.columns] == ["stack", "stack_mlp", "dd", "diffuser", "bc"]
+    for column in table.columns:
+        command = table.command(column, "maze2d-medium", "W")
+        assert ("experiments/maze2d.py:medium,multi_goal=true,budget=cpu" in command
+                if column.key.startswith("stack") else "--config.env.multi_goal=true" in command)
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0), "bc": ([60.0, 62.0, 64.0], 0.2)})
+    os.rename(os.path.join(runs, "maze2d"), os.path.join(runs, "maze2d-multigoal"))
+    with pytest.raises(rt.report.ReportError, match="multi_goal=False"):
+        rt.table_cells(table, runs)  # single-goal runs filed under the multi-goal table
+    for path, _, files in os.walk(runs):
+        if "config.json" in files:
+            with open(os.path.join(path, "config.json")) as f:
+                config = json.load(f)
+            config["env"]["multi_goal"] = True
+            with open(os.path.join(path, "config.json"), "w") as f:
+                json.dump(config, f)
+    _, record = rt.render(table, rt.table_cells(table, runs))
+    assert _claims(record)["Decision Stacks beats BC on every dataset"] == "held"

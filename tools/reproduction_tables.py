@@ -78,6 +78,9 @@ class Table:
     arg_help: str = ""
     # The experiment files' table budget every command of the table runs at (budget=...).
     budget_name: str = "cpu"
+    # Maze2D: whether every run of the table evaluated on a goal drawn at each reset
+    # (config.json env.multi_goal); None: not checked.
+    multi_goal: bool | None = None
 
     def command(self, column: Column, dataset: str, root: str) -> str:
         """`column`'s command for one dataset of this table, into `root`."""
@@ -293,6 +296,21 @@ MAZE2D_COLUMNS = (
 )
 _MAZE_NAMES = {c.key: c.label for c in MAZE2D_COLUMNS}
 
+
+def _multi_goal(column: Column) -> Column:
+    """A Maze2D column's training and evaluation with a goal drawn at every reset: the stack
+    through its experiment argument (ARG ends in ,multi_goal=true), a baseline by its env."""
+    if column.key.startswith("stack"):
+        return column
+    return dataclasses.replace(column, command=column.command.replace(
+        "--config.seed=$s", "--config.seed=$s --config.env.multi_goal=true"))
+
+
+# Multi2D: the same data and training as the single-goal table, evaluated on a goal drawn at
+# every reset. Each cell trains its own runs (the single-goal cells keep no checkpoints).
+MAZE2D_MULTI_GOAL_COLUMNS = tuple(_multi_goal(c) for c in MAZE2D_COLUMNS
+                                  if c.key in ("stack", "stack_mlp", "dd", "diffuser", "bc"))
+
 LOCOMOTION_COLUMNS = (
     Column("stack", "DS", "dstacks run --config experiments/locomotion.py:{arg},budget={budget} "
            "--seeds 0,1,2 --workdir {root}/{dataset}/stack"),
@@ -439,7 +457,22 @@ TABLES = (
                  "The stack's low seeds fail in its transformer action module, which does not "
                  "hold the ball at the goal: `results/maze2d_umaze_action_module_cpu.json` plans "
                  "the same trained observation and reward modules with an MLP inverse-dynamics "
-                 "action module, and with a faster progressive goal schedule set at evaluation.")),
+                 "action module, and with a faster progressive goal schedule set at evaluation."),
+          multi_goal=False),
+    Table("maze2d-multigoal", "Maze2D, multi goal (the paper's Table 1, Multi2D)",
+          "as maze2d (the same generated datasets, optimiser steps and models), every method "
+          "evaluated on a goal drawn at every reset (env.multi_goal)",
+          ("maze2d-umaze", "maze2d-medium", "maze2d-large"), MAZE2D_MULTI_GOAL_COLUMNS,
+          (Claim("Decision Stacks beats BC on every dataset",
+                 beats_everywhere("stack", "bc", _MAZE_NAMES)),
+           Claim("Decision Stacks with an MLP action module beats BC on every dataset",
+                 beats_everywhere("stack_mlp", "bc", _MAZE_NAMES))),
+          arg=lambda dataset: f"{dataset.split('-', 1)[1]},multi_goal=true",
+          arg_help="umaze, medium or large, followed by ,multi_goal=true",
+          notes=("Training does not read the goal mode, so a cell trains as its single-goal "
+                 "twin in maze2d.md and differs in the evaluation's goals (config.json: "
+                 "env.multi_goal; the tool rejects a run with the other goal mode).",),
+          multi_goal=True),
     Table("locomotion-mdp", "Locomotion, MDP (the paper's Table 2)",
           "budget=cpu of experiments/locomotion.py for every method: the same dataset, the same "
           "optimiser steps, U-Nets of dim 32 x (1, 2, 4) for the diffusion methods, 3 training "
@@ -711,9 +744,21 @@ def table_cells(table: Table, runs_dir: str) -> dict:
                 raise report.ReportError(f"{path}: expected one method and dataset, found "
                                          f"{[(r['dataset'], r['method']) for r in rows]}")
             row = rows[0]
+            if table.multi_goal is not None:
+                _check_goal_mode(row["dirs"], table.multi_goal)
             row["dirs"] = [os.path.relpath(d, runs_dir) for d in row["dirs"]]
             cells[(dataset, column.key)] = row
     return cells
+
+
+def _check_goal_mode(run_dirs: Sequence[str], multi_goal: bool) -> None:
+    """A single-goal run in a multi-goal table (or the reverse) would be a silently wrong cell."""
+    for run in run_dirs:
+        with open(os.path.join(run, "config.json")) as f:
+            found = bool(json.load(f).get("env", {}).get("multi_goal", False))
+        if found != multi_goal:
+            raise report.ReportError(f"{run}: evaluated with env.multi_goal={found}, but its "
+                                     f"table holds runs with multi_goal={multi_goal}")
 
 
 def _cell_statistics(caption: str, datasets: Sequence[str], columns: Sequence[Column],
