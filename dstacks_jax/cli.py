@@ -210,11 +210,16 @@ def _train(options: Options) -> tuple:
     return stack, state
 
 
-def _evaluate_workdir(options: Options, stack=None, params=None, step=None) -> None:
-    """Evaluates `stack` (default: the latest checkpoint in the work dir) and prints the score."""
+def _evaluate_workdir(options: Options, stack=None, params=None, step=None,
+                      module_checkpoints: dict | None = None) -> None:
+    """Evaluates `stack` (default: the latest checkpoint in the work dir) and prints the score.
+    A stack assembled from `module_checkpoints` ({role: checkpoint dir}) leaves its record in
+    the work dir: config.json, the assembled stack's resolved config as a trained run writes
+    it, and the module checkpoints (relative to the work dir) in eval.json."""
     from dstacks_jax.checkpoints import load_checkpoint, stack_params
     from dstacks_jax.experiment.evaluation import evaluate_stack
     from dstacks_jax.experiment.spec import parse_experiment
+    from dstacks_jax.experiment.training import write_resolved_config
 
     workdir = options.workdir
     experiment, stack_fields = parse_experiment(options.config)
@@ -222,7 +227,10 @@ def _evaluate_workdir(options: Options, stack=None, params=None, step=None) -> N
         stack, state, _, meta = load_checkpoint(os.path.join(workdir, "checkpoints"))
         params, step = stack_params(state, experiment.eval.use_ema), meta["step"]
     stack = _with_planner_settings(stack, stack_fields)
-    report = evaluate_stack(stack, params, experiment, workdir, step, progress=options.progress)
+    if module_checkpoints is not None:
+        write_resolved_config(workdir, experiment, stack.config)
+    report = evaluate_stack(stack, params, experiment, workdir, step, progress=options.progress,
+                            module_checkpoints=module_checkpoints)
     print(f"{report['env']}: normalised score {report['score_mean']:.1f} "
           f"+- {report['score_stderr']:.1f} over {report['num_episodes']} episodes "
           f"({report['wall_time_s']:.0f} s, {report['backend']} physics); "
@@ -360,9 +368,11 @@ def _evaluate_command(options: Options) -> None:
         _evaluate_workdir(options)
         return
     experiment, _ = parse_experiment(options.config)
-    stack, params = load_stack_from_modules(dict(options.module_checkpoints),
-                                            use_ema=experiment.eval.use_ema)
-    _evaluate_workdir(options, stack, params)
+    sources = dict(options.module_checkpoints)
+    stack, params = load_stack_from_modules(sources, use_ema=experiment.eval.use_ema)
+    # Recorded relative to the work dir: a table's cells move with their sources.
+    _evaluate_workdir(options, stack, params, module_checkpoints={
+        role: os.path.relpath(d, options.workdir) for role, d in sources.items()})
 
 
 def _datagen_command(options: Options) -> None:

@@ -21,9 +21,11 @@ Each module has the paper's sizes for its role and kind (dstacks_jax/paper_recip
 diffusion U-Net 128 x (1, 4, 8) K = 200 guidance 2.2 temperature 0.5, observation GPT 512 x 4
 layers x 16 heads; reward / action diffusion U-Net 32, reward transformer 64 x 1 head x 3+3,
 action transformer 128 x 4 heads x 3+3; MLPs 2 x 512. POMDP: the last two velocity dims hidden
-(hopper 11 -> 9). The paper trains 2 + 3 + 3 modules and combines them; runs of this file that
-share a module kind train it again (combine trained modules with
-dstacks_jax.checkpoints.load_stack_from_modules instead).
+(hopper 11 -> 9). The paper trains 2 + 3 + 3 modules and combines them; so does the grid's
+table: three runs of this file hold every kind of every role, and `dstacks evaluate
+--observation_checkpoint A --reward_checkpoint B --action_checkpoint C` assembles any other
+combination from them (`python tools/reproduction_tables.py --missing WORK --table arch-grid`
+prints both steps).
 
 Data: hopper-medium (see experiments/locomotion.py; --config.data.path=FILE for a D4RL file).
 """

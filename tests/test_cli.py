@@ -88,7 +88,13 @@ def test_run_writes_every_output_and_resumes(tmp_path):
                                  for role in ("observation", "reward", "action")),
                         data_dir=tmp_path / "data")
     assert combined.returncode == 0, combined.stderr[-3000:]
-    assert len(json.loads((tmp_path / "mix" / "eval.json").read_text())["scores"]) == 3
+    mixed = json.loads((tmp_path / "mix" / "eval.json").read_text())
+    assert len(mixed["scores"]) == 3
+    # The assembled stack's record: its modules' checkpoints and its resolved config.
+    assert mixed["module_checkpoints"] == {role: "../work/checkpoints"
+                                           for role in ("observation", "reward", "action")}
+    trained = json.loads((workdir / "config.json").read_text())
+    assert json.loads((tmp_path / "mix" / "config.json").read_text())["stack"] == trained["stack"]
     # Evaluation takes planner settings from the config and says so; a trained shape it cannot
     # change stays the checkpoint's, and it says that too.
     tried = _dstacks("evaluate", f"--config={QUICKSTART}", f"--workdir={workdir}", *TINY,

@@ -293,12 +293,76 @@ def test_the_architecture_grid_claims_and_its_grid_view():
     assert "| diffusion / mlp | not run | not run | not run |" in view
 
 
-def test_the_architecture_grid_commands_name_their_module_kinds():
+def test_the_architecture_grid_trains_three_stacks_and_assembles_the_other_cells():
     table = next(t for t in rt.TABLES if t.name == "arch-grid")
-    column = next(c for c in table.columns if c.key == "transformer_mlp_diffusion")
-    assert table.command(column, "hopper-medium", "W") == (
-        "dstacks run --config experiments/arch_grid.py:transformer,mlp,diffusion,budget=cpu "
-        "--seeds 0,1,2 --workdir W/hopper-medium/transformer_mlp_diffusion")
+    columns = {c.key: c for c in table.columns}
+    trained = [k for k, c in columns.items() if c.command.startswith("dstacks run")]
+    assert trained == ["diffusion_diffusion_diffusion", "diffusion_mlp_mlp",
+                       "transformer_transformer_transformer"]
+    assert table.command(columns["diffusion_mlp_mlp"], "hopper-medium", "W") == (
+        "dstacks run --config experiments/arch_grid.py:diffusion,mlp,mlp,budget=cpu "
+        "--seeds 0,1,2 --workdir W/hopper-medium/diffusion_mlp_mlp")
+    # Every other cell reads each role's module from a trained cell with that role's kind.
+    for key, column in columns.items():
+        if key in trained:
+            continue
+        command = table.command(column, "hopper-medium", "W")
+        assert command.count("dstacks evaluate") == 1 and "dstacks run" not in command
+        assert f"experiments/arch_grid.py:{key.replace('_', ',')},budget=cpu" in command
+        for role, kind in zip(("observation", "reward", "action"), key.split("_")):
+            source = next(t for t in trained if t.split("_")[("observation", "reward",
+                                                                "action").index(role)] == kind)
+            assert f"--{role}_checkpoint W/hopper-medium/{source}/seed_$s/checkpoints" in command
+
+
+def _finished_run(path, checkpoints: bool = True) -> None:
+    os.makedirs(path / "checkpoints" if checkpoints else path)
+    (path / "eval.json").write_text("{}")
+
+
+def test_missing_assembled_cells_wait_until_the_work_root_holds_all_their_sources(tmp_path):
+    work = tmp_path / "work"
+    grid = work / "arch-grid" / "hopper-medium"
+    waiting: list[str] = []
+    lines = rt.missing_commands(str(work), str(tmp_path / "runs"), only_tables=("arch-grid",),
+                                waiting=waiting)
+    assert len(lines) == 3 and all(line.startswith("dstacks run") for line in lines)
+    assert len(waiting) == 15  # nothing committed under this runs folder
+    for seed in range(3):  # two of the three sources finish
+        for source in ("diffusion_diffusion_diffusion", "diffusion_mlp_mlp"):
+            _finished_run(grid / source / f"seed_{seed}")
+    waiting.clear()
+    lines = rt.missing_commands(str(work), str(tmp_path / "runs"), only_tables=("arch-grid",),
+                                waiting=waiting)
+    # The cells with diffusion observations and no transformer module assemble now, seed by
+    # seed; the rest still wait for the all-transformer stack, whose training is printed.
+    ready = [line for line in lines if "dstacks evaluate" in line]
+    # diffusion / {diffusion, mlp} / {diffusion, mlp} less the two trained: 2 cells x 3 seeds
+    assert len(ready) == 2 * 3
+    assert {line.split("--workdir ")[-1].split("/")[-2] for line in ready} == {
+        "diffusion_diffusion_mlp", "diffusion_mlp_diffusion"}
+    training = [line for line in lines if line.startswith("dstacks run")]
+    assert len(training) == 1 and "transformer_transformer_transformer" in training[0]
+    assert len(lines) == len(ready) + 1 and len(waiting) == 15 - 2
+    for seed in range(3):
+        _finished_run(grid / "transformer_transformer_transformer" / f"seed_{seed}")
+    waiting.clear()
+    lines = rt.missing_commands(str(work), str(tmp_path / "runs"), only_tables=("arch-grid",),
+                                waiting=waiting)
+    assert len(lines) == 15 * 3 and not waiting
+
+
+def test_a_grid_cell_with_other_module_kinds_is_rejected(tmp_path):
+    table = next(t for t in rt.TABLES if t.name == "arch-grid")
+    run = tmp_path / "runs" / "arch-grid" / "hopper-medium" / "diffusion_mlp_mlp"
+    for seed in range(3):
+        config = {"stack": {"observation": {"kind": "diffusion"}, "reward": {"kind": "mlp"},
+                            "action": {"kind": "transformer"}},
+                  "train": {"steps": 3000}, "data": {"name": "hopper-medium"},
+                  "env": {"name": "hopper", "pomdp": "last2_velocity"}}
+        _write_run(str(run / f"seed_{seed}"), config, seed, 10.0, None)
+    with pytest.raises(rt.report.ReportError, match="not the column's"):
+        rt.table_cells(table, str(tmp_path / "runs"))
 
 
 def test_the_architecture_grid_table_covers_the_experiment_files_combinations():

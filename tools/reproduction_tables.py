@@ -78,9 +78,9 @@ class Table:
     arg_help: str = ""
     # The experiment files' table budget every command of the table runs at (budget=...).
     budget_name: str = "cpu"
-    # Maze2D: whether every run of the table evaluated on a goal drawn at each reset
-    # (config.json env.multi_goal); None: not checked.
-    multi_goal: bool | None = None
+    # (column key, run directories) -> raises report.ReportError for a run that does not belong
+    # in that column of this table (a wrong goal mode, other module kinds); None: no check.
+    check_runs: Callable[[str, Sequence[str]], None] | None = None
 
     def command(self, column: Column, dataset: str, root: str) -> str:
         """`column`'s command for one dataset of this table, into `root`."""
@@ -373,11 +373,40 @@ def grid_key(observation: str, reward: str, action: str) -> str:
     return f"{observation}_{reward}_{action}"
 
 
-GRID_COLUMNS = tuple(
-    Column(grid_key(o, r, a), f"{o} / {r} / {a}",
-           f"dstacks run --config experiments/arch_grid.py:{o},{r},{a},budget={{budget}} "
-           f"--seeds 0,1,2 --workdir {{root}}/{{dataset}}/{grid_key(o, r, a)}")
-    for o in GRID_OBSERVATION_KINDS for r in GRID_REWARD_KINDS for a in GRID_ACTION_KINDS)
+# As the paper does, modules are trained once and combined: a module trains alone on the data
+# (teacher forcing, its own loss and random stream), so the same module comes out of any stack
+# of the same seed. Three stacks hold every kind of every role; the other 15 cells assemble
+# theirs from these cells' checkpoints (`dstacks evaluate --<role>_checkpoint`), and each run
+# records its module checkpoints in eval.json.
+GRID_TRAINED = (("diffusion", "diffusion", "diffusion"), ("transformer", "transformer",
+                                                         "transformer"),
+                ("diffusion", "mlp", "mlp"))
+
+
+def grid_source(role: str, kind: str) -> str:
+    """The trained grid cell whose `role` module is of `kind`."""
+    index = ("observation", "reward", "action").index(role)
+    return grid_key(*next(c for c in GRID_TRAINED if c[index] == kind))
+
+
+def _grid_column(o: str, r: str, a: str) -> Column:
+    key = grid_key(o, r, a)
+    spec = f"experiments/arch_grid.py:{o},{r},{a},budget={{budget}}"
+    if (o, r, a) in GRID_TRAINED:
+        return Column(key, f"{o} / {r} / {a}", f"dstacks run --config {spec} --seeds 0,1,2 "
+                                               f"--workdir {{root}}/{{dataset}}/{key}")
+    run = "{root}/{dataset}/" + key + "/seed_$s"
+    modules = " ".join(f"--{role}_checkpoint {{root}}/{{dataset}}/{grid_source(role, kind)}/"
+                       "seed_$s/checkpoints"
+                       for role, kind in (("observation", o), ("reward", r), ("action", a)))
+    return Column(key, f"{o} / {r} / {a}",
+                  f"for s in 0 1 2; do mkdir -p {run} && cp {{root}}/{{dataset}}/"
+                  f"{grid_source('observation', o)}/seed_$s/data.json {run}/ && dstacks "
+                  f"evaluate --config {spec} --config.seed=$s {modules} --workdir {run}; done")
+
+
+GRID_COLUMNS = tuple(_grid_column(o, r, a) for o in GRID_OBSERVATION_KINDS
+                     for r in GRID_REWARD_KINDS for a in GRID_ACTION_KINDS)
 _GRID_NAMES = {c.key: c.label for c in GRID_COLUMNS}
 _GRID_PURE = {kind: grid_key(kind, kind, kind) for kind in ("diffusion", "transformer")}
 
@@ -431,6 +460,34 @@ def grid_view(cells: dict) -> list[str]:
     return lines + [""]
 
 
+def _run_config(run: str) -> dict:
+    with open(os.path.join(run, "config.json")) as f:
+        return json.load(f)
+
+
+def goal_mode_check(multi_goal: bool) -> Callable[[str, Sequence[str]], None]:
+    """A single-goal run in a multi-goal table (or the reverse) would be a silently wrong cell."""
+    def check(key: str, run_dirs: Sequence[str]) -> None:
+        for run in run_dirs:
+            found = bool(_run_config(run).get("env", {}).get("multi_goal", False))
+            if found != multi_goal:
+                raise report.ReportError(f"{run}: evaluated with env.multi_goal={found}, but "
+                                         f"its table holds runs with multi_goal={multi_goal}")
+    return check
+
+
+def grid_kinds_check(key: str, run_dirs: Sequence[str]) -> None:
+    """Every run of a grid cell has the module kinds its column names (config.json's stack, as
+    trained, or as assembled from other cells' modules)."""
+    expected = dict(zip(("observation", "reward", "action"), key.split("_")))
+    for run in run_dirs:
+        stack = _run_config(run)["stack"]
+        found = {role: stack[role]["kind"] for role in expected}
+        if found != expected:
+            raise report.ReportError(f"{run}: its stack has module kinds {found}, not the "
+                                     f"column's {expected}")
+
+
 TABLES = (
     Table("maze2d", "Maze2D, single goal (the paper's Table 1)",
           "budget=cpu of experiments/maze2d.py for every method: the same generated dataset, the "
@@ -458,7 +515,7 @@ TABLES = (
                  "hold the ball at the goal: `results/maze2d_umaze_action_module_cpu.json` plans "
                  "the same trained observation and reward modules with an MLP inverse-dynamics "
                  "action module, and with a faster progressive goal schedule set at evaluation."),
-          multi_goal=False),
+          check_runs=goal_mode_check(False)),
     Table("maze2d-multigoal", "Maze2D, multi goal (the paper's Table 1, Multi2D)",
           "as maze2d (the same generated datasets, optimiser steps and models), every method "
           "evaluated on a goal drawn at every reset (env.multi_goal)",
@@ -472,7 +529,7 @@ TABLES = (
           notes=("Training does not read the goal mode, so a cell trains as its single-goal "
                  "twin in maze2d.md and differs in the evaluation's goals (config.json: "
                  "env.multi_goal; the tool rejects a run with the other goal mode).",),
-          multi_goal=True),
+          check_runs=goal_mode_check(True)),
     Table("locomotion-mdp", "Locomotion, MDP (the paper's Table 2)",
           "budget=cpu of experiments/locomotion.py for every method: the same dataset, the same "
           "optimiser steps, U-Nets of dim 32 x (1, 2, 4) for the diffusion methods, 3 training "
@@ -546,11 +603,16 @@ TABLES = (
           arg=lambda dataset: dataset, arg_help="unused: each column names its module kinds",
           notes=("diffusion / transformer / transformer is the locomotion-pomdp table's DS "
                  "configuration on hopper-medium (the same config; each table runs its own).",
-                 "Each cell trains its three modules together. The paper trains 2 + 3 + 3 "
-                 "modules once and combines them (dstacks_jax.checkpoints."
-                 "load_stack_from_modules does that here); separate training only costs more.",
+                 "As in the paper, modules are trained once and combined: three cells train "
+                 "(diffusion / diffusion / diffusion, transformer / transformer / transformer, "
+                 "diffusion / mlp / mlp: every kind of every role) and the other 15 evaluate "
+                 "stacks assembled from those cells' module checkpoints, seed by seed (each "
+                 "run's eval.json names its module checkpoints). A module trains alone on the "
+                 "data (teacher forcing), so it comes out the same from any stack of its seed. "
+                 "diffusion / diffusion / mlp was trained as a stack of its own before this "
+                 "(its cell.json).",
                  _DATASET_NOTE),
-          view=grid_view),
+          view=grid_view, check_runs=grid_kinds_check),
 )
 
 # The tables' larger budget: the experiment files' budget=gpu trains every method of a table
@@ -649,15 +711,12 @@ def full_cells(cells: dict) -> dict:
 _PER_SEED_PREFIX, _PER_SEED_SUFFIX = "for s in 0 1 2; do ", "; done"
 
 
-
-
-def _source_column(column: Column, columns: Sequence[Column]) -> Column | None:
-    """The column whose run directories `column`'s command reads (a goal-schedule variant or a
-    target-return column evaluates another column's checkpoints), or None."""
-    for other in columns:
-        if other.key != column.key and "{root}/{dataset}/" + other.key + "/" in column.command:
-            return other
-    return None
+def _source_columns(column: Column, columns: Sequence[Column]) -> list[Column]:
+    """The columns whose run directories `column`'s command reads (a goal-schedule variant or a
+    target-return column evaluates another column's checkpoints; an assembled grid cell reads
+    up to three), in table order."""
+    return [other for other in columns
+            if other.key != column.key and "{root}/{dataset}/" + other.key + "/" in column.command]
 
 
 def _per_seed(command: str) -> list[str]:
@@ -670,14 +729,18 @@ def _per_seed(command: str) -> list[str]:
 
 
 def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES,
-                     only_tables: Sequence[str] = (), only_datasets: Sequence[str] = ()
-                     ) -> list[str]:
+                     only_tables: Sequence[str] = (), only_datasets: Sequence[str] = (),
+                     waiting: list[str] | None = None) -> list[str]:
     """Shell commands that run every cell with fewer than MIN_SEEDS seeds in runs_dir, into
     work_root/<table>/ (then `--collect work_root`): one line per job that can run beside the
     others. A baseline column's seeds are separate lines. A column that evaluates another
     column's checkpoints follows that column on its line (seed by seed when both run per seed)
     unless work_root holds finished runs of it, every seed with its checkpoints (committed runs
-    keep none): the source is then retrained, and its cell replaced when collected."""
+    keep none): the source is then retrained, and its cell replaced when collected. A cell
+    whose runs work_root holds finished is left out (collect it). A column
+    that reads several columns' checkpoints runs once work_root holds all of them: until then
+    its sources' lines are printed and the cell is added to `waiting` (run --missing again
+    when they finish)."""
     lines = []
     for table in tables:
         if only_tables and table.name not in only_tables:
@@ -694,25 +757,36 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                 return len(finished_seeds(os.path.join(runs_dir, table.name, dataset,
                                                        column.key))) < MIN_SEEDS
 
+            def finished_in_work(column: Column) -> bool:
+                # Every seed finished, with its checkpoints (eval.json alone is not enough).
+                source_dir = os.path.join(work_root, table.name, dataset, column.key)
+                seeds = [f"seed_{seed}" for seed in range(MIN_SEEDS)]
+                return set(seeds) <= set(finished_seeds(source_dir)) and all(
+                    os.path.isdir(os.path.join(source_dir, seed, "checkpoints"))
+                    for seed in seeds)
+
             chains: dict[str, list[Column]] = {}  # source key -> its missing dependents
             for column in table.columns:
-                source = _source_column(column, table.columns)
-                if source is None:
-                    if missing(column):
+                sources = _source_columns(column, table.columns)
+                if not sources:
+                    # Finished in work_root: collect it rather than run it again.
+                    if missing(column) and not finished_in_work(column):
                         chains.setdefault(column.key, [])
                     continue
                 if not missing(column):
                     continue
-                # Finished source runs in work_root (checkpoints and eval.json per seed) are
-                # collected with the variant, so the two cells stay one training.
-                source_dir = os.path.join(work_root, table.name, dataset, source.key)
-                seeds = [f"seed_{seed}" for seed in range(MIN_SEEDS)]
-                if set(seeds) <= set(finished_seeds(source_dir)) and all(
-                        os.path.isdir(os.path.join(source_dir, seed, "checkpoints"))
-                        for seed in seeds):
+                # Finished source runs in work_root are collected with the variant, so the
+                # cells stay one training.
+                unfinished = [c for c in sources if not finished_in_work(c)]
+                if not unfinished:
                     lines.extend(_per_seed(command(column)))
+                elif len(sources) == 1:
+                    chains.setdefault(sources[0].key, []).append(column)
                 else:
-                    chains.setdefault(source.key, []).append(column)
+                    for source in unfinished:
+                        chains.setdefault(source.key, [])
+                    if waiting is not None:
+                        waiting.append(f"{table.name}/{dataset}/{column.key}")
             for key, dependents in chains.items():
                 if not dependents:
                     lines.extend(_per_seed(command(by_key[key])))
@@ -744,21 +818,11 @@ def table_cells(table: Table, runs_dir: str) -> dict:
                 raise report.ReportError(f"{path}: expected one method and dataset, found "
                                          f"{[(r['dataset'], r['method']) for r in rows]}")
             row = rows[0]
-            if table.multi_goal is not None:
-                _check_goal_mode(row["dirs"], table.multi_goal)
+            if table.check_runs is not None:
+                table.check_runs(column.key, row["dirs"])
             row["dirs"] = [os.path.relpath(d, runs_dir) for d in row["dirs"]]
             cells[(dataset, column.key)] = row
     return cells
-
-
-def _check_goal_mode(run_dirs: Sequence[str], multi_goal: bool) -> None:
-    """A single-goal run in a multi-goal table (or the reverse) would be a silently wrong cell."""
-    for run in run_dirs:
-        with open(os.path.join(run, "config.json")) as f:
-            found = bool(json.load(f).get("env", {}).get("multi_goal", False))
-        if found != multi_goal:
-            raise report.ReportError(f"{run}: evaluated with env.multi_goal={found}, but its "
-                                     f"table holds runs with multi_goal={multi_goal}")
 
 
 def _cell_statistics(caption: str, datasets: Sequence[str], columns: Sequence[Column],
@@ -960,8 +1024,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if (args.table or args.dataset) and not args.missing:
         parser.error("--table and --dataset select cells for --missing")
     if args.missing:
-        for line in missing_commands(args.missing, runs_dir, TABLES, args.table, args.dataset):
+        waiting: list[str] = []
+        for line in missing_commands(args.missing, runs_dir, TABLES, args.table, args.dataset,
+                                     waiting):
             print(line)
+        if waiting:
+            print(f"{len(waiting)} cells assemble other cells' modules and wait for their runs "
+                  f"in {args.missing}: run --missing again once the lines above finish "
+                  f"({', '.join(waiting)})", file=sys.stderr)
         return 0
     if args.check:
         stale = check(runs_dir, out_dir)

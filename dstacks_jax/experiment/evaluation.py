@@ -19,11 +19,13 @@ EVAL_FILE = "eval.json"
 
 def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentConfig,
                    workdir: str | None = None, step: int | None = None, *,
-                   progress: bool = False) -> dict:
+                   progress: bool = False, module_checkpoints: dict | None = None) -> dict:
     """Batched closed-loop evaluation; writes eval.json (and plots) into `workdir` if given, and
     score_mean / score_stderr / return_mean to its TensorBoard log at training `step` if given.
 
     progress: a bar on stderr over the rollout's time steps (host callbacks from the scan).
+    module_checkpoints: {role: checkpoint dir} of a stack assembled from several runs, recorded
+    in eval.json.
     """
     from dstacks_jax.envs.evaluate import make_evaluate
     from dstacks_jax.monitoring.progress import Progress
@@ -44,6 +46,8 @@ def evaluate_stack(stack: DecisionStack, params: dict, experiment: ExperimentCon
     report = evaluation_report(experiment, result, step, time.perf_counter() - start,
                                scored_as=env.name, planner=planner_settings(stack),
                                target_return=target)
+    if module_checkpoints is not None:
+        report["module_checkpoints"] = dict(module_checkpoints)
     if workdir is not None:
         write_evaluation(workdir, experiment, result, report)
     return report

@@ -24,7 +24,7 @@ from dstacks_jax.experiment.datasets import (adapt_dataset_to_env, load_experime
                                              data_record, prepare_datasets,
                                              write_data_record)
 from dstacks_jax.experiment.spec import build_stack_config, parse_experiment
-from dstacks_jax.experiment.training import _write_resolved_config
+from dstacks_jax.experiment.training import write_resolved_config
 from dstacks_jax.loop import fit_seeds
 from dstacks_jax.stack import DecisionStack
 from dstacks_jax.train import TrainState
@@ -85,7 +85,7 @@ def train_experiment_seeds(config: Any, workdir: str, seeds: Sequence[int],
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
     stack = DecisionStack(stack_config, train_data.normalizers)
     for seed, directory in zip(seeds, workdirs):
-        _write_resolved_config(directory, dataclasses.replace(experiment, seed=seed),
+        write_resolved_config(directory, dataclasses.replace(experiment, seed=seed),
                                stack_config)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     log = None if on_log is None else (lambda index, record: on_log(seeds[index], record))

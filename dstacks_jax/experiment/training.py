@@ -41,14 +41,14 @@ def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] |
     stack_config = build_stack_config(stack_fields, episodes)
     train_data, val_data = prepare_datasets(experiment, stack_config, episodes)
     stack = DecisionStack(stack_config, train_data.normalizers)
-    _write_resolved_config(workdir, experiment, stack_config)
+    write_resolved_config(workdir, experiment, stack_config)
     state = fit(stack, experiment.train, train_data, jax.random.PRNGKey(experiment.seed), workdir,
                 validation=val_data, on_log=on_log, progress=show_progress)
     save_learning_curves(workdir)
     return stack, state
 
 
-def _write_resolved_config(workdir: str, experiment: ExperimentConfig,
+def write_resolved_config(workdir: str, experiment: ExperimentConfig,
                            stack_config: StackConfig) -> None:
     os.makedirs(workdir, exist_ok=True)
     resolved = {**to_dict(experiment), "stack": to_dict(stack_config)}
