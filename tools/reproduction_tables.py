@@ -488,20 +488,25 @@ def grid_kinds_check(key: str, run_dirs: Sequence[str]) -> None:
                                      f"column's {expected}")
 
 
+# The Maze2D claims both goal modes test.
+_MAZE_STACK_BEATS_BC = Claim("Decision Stacks beats BC on every dataset",
+                             beats_everywhere("stack", "bc", _MAZE_NAMES))
+_MAZE_STACK_MLP_BEATS_BC = Claim("Decision Stacks with an MLP action module beats BC on every "
+                                 "dataset", beats_everywhere("stack_mlp", "bc", _MAZE_NAMES))
+
+
 TABLES = (
     Table("maze2d", "Maze2D, single goal (the paper's Table 1)",
           "budget=cpu of experiments/maze2d.py for every method: the same generated dataset, the "
           "same optimiser steps, U-Nets of dim 32 x (1, 2, 4) for the diffusion methods, 3 "
           "training seeds x 15 evaluation episodes per cell",
           ("maze2d-umaze", "maze2d-medium", "maze2d-large"), MAZE2D_COLUMNS,
-          (Claim("Decision Stacks beats BC on every dataset",
-                 beats_everywhere("stack", "bc", _MAZE_NAMES)),
+          (_MAZE_STACK_BEATS_BC,
            Claim("progressive conditioning removes the Maze2D detour",
                  removes_detour("stack_progressive_only", "stack_no_goal_schedule", _MAZE_NAMES)),
            Claim("goal hold (ours) removes the Maze2D detour",
                  removes_detour("stack", "stack_no_goal_schedule", _MAZE_NAMES)),
-           Claim("Decision Stacks with an MLP action module beats BC on every dataset",
-                 beats_everywhere("stack_mlp", "bc", _MAZE_NAMES)),
+           _MAZE_STACK_MLP_BEATS_BC,
            Claim("progressive conditioning removes the Maze2D detour (MLP action module)",
                  removes_detour("stack_mlp_progressive_only", "stack_mlp_no_goal_schedule",
                                 _MAZE_NAMES)),
@@ -520,10 +525,7 @@ TABLES = (
           "as maze2d (the same generated datasets, optimiser steps and models), every method "
           "evaluated on a goal drawn at every reset (env.multi_goal)",
           ("maze2d-umaze", "maze2d-medium", "maze2d-large"), MAZE2D_MULTI_GOAL_COLUMNS,
-          (Claim("Decision Stacks beats BC on every dataset",
-                 beats_everywhere("stack", "bc", _MAZE_NAMES)),
-           Claim("Decision Stacks with an MLP action module beats BC on every dataset",
-                 beats_everywhere("stack_mlp", "bc", _MAZE_NAMES))),
+          (_MAZE_STACK_BEATS_BC, _MAZE_STACK_MLP_BEATS_BC),
           arg=lambda dataset: f"{dataset.split('-', 1)[1]},multi_goal=true",
           arg_help="umaze, medium or large, followed by ,multi_goal=true",
           notes=("Training does not read the goal mode, so a cell trains as its single-goal "
