@@ -350,6 +350,11 @@ def test_missing_assembled_cells_wait_until_the_work_root_holds_all_their_source
     lines = rt.missing_commands(str(work), str(tmp_path / "runs"), only_tables=("arch-grid",),
                                 waiting=waiting)
     assert len(lines) == 15 * 3 and not waiting
+    # An assembled cell evaluated in the work root (no checkpoints of its own) is done.
+    for seed in range(3):
+        _finished_run(grid / "diffusion_diffusion_mlp" / f"seed_{seed}", checkpoints=False)
+    lines = rt.missing_commands(str(work), str(tmp_path / "runs"), only_tables=("arch-grid",))
+    assert len(lines) == 14 * 3 and not any("/diffusion_diffusion_mlp/" in line for line in lines)
 
 
 def test_a_grid_cell_with_other_module_kinds_is_rejected(tmp_path):

@@ -759,23 +759,24 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                 return len(finished_seeds(os.path.join(runs_dir, table.name, dataset,
                                                        column.key))) < MIN_SEEDS
 
-            def finished_in_work(column: Column) -> bool:
-                # Every seed finished, with its checkpoints (eval.json alone is not enough).
+            def finished_in_work(column: Column, checkpoints: bool = True) -> bool:
+                # Every seed finished (eval.json) and, for a source, with its checkpoints.
                 source_dir = os.path.join(work_root, table.name, dataset, column.key)
                 seeds = [f"seed_{seed}" for seed in range(MIN_SEEDS)]
-                return set(seeds) <= set(finished_seeds(source_dir)) and all(
+                return set(seeds) <= set(finished_seeds(source_dir)) and (not checkpoints or all(
                     os.path.isdir(os.path.join(source_dir, seed, "checkpoints"))
-                    for seed in seeds)
+                    for seed in seeds))
 
             chains: dict[str, list[Column]] = {}  # source key -> its missing dependents
             for column in table.columns:
                 sources = _source_columns(column, table.columns)
+                # Finished in work_root: collect it rather than run it again.
+                done = finished_in_work(column, checkpoints=False)
                 if not sources:
-                    # Finished in work_root: collect it rather than run it again.
-                    if missing(column) and not finished_in_work(column):
+                    if missing(column) and not done:
                         chains.setdefault(column.key, [])
                     continue
-                if not missing(column):
+                if not missing(column) or done:
                     continue
                 # Finished source runs in work_root are collected with the variant, so the
                 # cells stay one training.
