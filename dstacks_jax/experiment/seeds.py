@@ -86,7 +86,7 @@ def train_experiment_seeds(config: Any, workdir: str, seeds: Sequence[int],
     stack = DecisionStack(stack_config, train_data.normalizers)
     for seed, directory in zip(seeds, workdirs):
         write_resolved_config(directory, dataclasses.replace(experiment, seed=seed),
-                               stack_config)
+                              stack_config)
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     log = None if on_log is None else (lambda index, record: on_log(seeds[index], record))
     state = fit_seeds(stack, experiment.train, train_data, keys, workdirs, seeds=seeds,

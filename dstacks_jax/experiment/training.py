@@ -49,7 +49,10 @@ def train_experiment(config: Any, workdir: str, on_log: Callable[[dict], None] |
 
 
 def write_resolved_config(workdir: str, experiment: ExperimentConfig,
-                           stack_config: StackConfig) -> None:
+                          stack_config: StackConfig) -> None:
+    """config.json: the experiment and the stack as resolved for `workdir`'s runs; refuses a
+    work dir whose config.json describes another run (resuming may only extend train.steps or
+    change the evaluation)."""
     os.makedirs(workdir, exist_ok=True)
     resolved = {**to_dict(experiment), "stack": to_dict(stack_config)}
     path = os.path.join(workdir, RESOLVED_CONFIG_FILE)
