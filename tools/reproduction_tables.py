@@ -571,7 +571,10 @@ TABLES = (
                  "than a data step; given the real observations as its plan, the action "
                  "module's error falls from 0.36 to 0.11 on halfcheetah (0.25 on walker2d). The "
                  "observation module is the weak module at this budget "
-                 "(results/reproduction/diagnostics/).",
+                 "(results/reproduction/diagnostics/). Training walker2d's seed 0 for 6,000 and "
+                 "12,000 steps improves those plan errors but not the walker (8.0, then -0.2): "
+                 "its plans still move half as far per step as the data "
+                 "(diagnostics/more_steps/).",
                  _DATASET_NOTE),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
