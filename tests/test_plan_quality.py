@@ -63,3 +63,23 @@ def test_the_oracle_plan_replaces_the_observation_module_only():
                                                 jax.random.PRNGKey(1)),
                        episodes.observations[0], goal, jax.random.PRNGKey(2))
     assert not np.allclose(np.asarray(own.plan), np.asarray(plan))
+
+
+def test_settings_override_config_entries_with_their_types_and_reject_unknown_keys():
+    import ml_collections
+
+    config = ml_collections.ConfigDict({"stack": {"observation": {"diffusion": {
+        "temperature": 0.1, "warm_start_steps": 4, "use_guidance": True}}}})
+    pq.apply_settings(config, ["stack.observation.diffusion.temperature=1.0",
+                               "stack.observation.diffusion.warm_start_steps=0",
+                               "stack.observation.diffusion.use_guidance=false"])
+    diffusion = config.stack.observation.diffusion
+    assert (diffusion.temperature, diffusion.warm_start_steps, diffusion.use_guidance) == (
+        1.0, 0, False)
+    assert isinstance(diffusion.warm_start_steps, int)
+    for bad, match in (("stack.observation.diffusion.tempo=1", "no such entry"),
+                       ("stack.reward.kind=mlp", "no such entry"),
+                       ("stack.observation.diffusion.use_guidance=maybe", "true or false"),
+                       ("temperature", "KEY=VALUE")):
+        with pytest.raises(ValueError, match=match):
+            pq.apply_settings(config, [bad])

@@ -1,7 +1,8 @@
 """How good are a trained stack's first plans and actions on states of its own dataset?
 
     python tools/plan_quality.py --config experiments/locomotion.py:walker2d-medium,budget=cpu \
-        --workdir RUN_DIR [--states 32] [--seed 0] [--out plan_quality.json]
+        --workdir RUN_DIR [--states 32] [--seed 0] [--out plan_quality.json] \
+        [--set stack.observation.diffusion.temperature=1.0 ...]
 
 From `--states` dataset states (drawn with `--seed` among steps with at least a plan horizon of
 the same episode after them), the stack plans as at the start of an evaluation episode
@@ -19,7 +20,10 @@ observation normaliser's units:
   episode's real observations (the reward and action modules still run). Far below
   action_error, it says the plans, not the action module, lose the actions.
 
-The checkpoint is the work dir's latest (EMA weights, as evaluation uses).
+The checkpoint is the work dir's latest (EMA weights, as evaluation uses). `--set KEY=VALUE`
+overrides a config entry; planner settings (the goal schedule, the observation sampler's
+guidance, temperature, warm start) then apply to the trained stack as `dstacks evaluate` applies
+them, and the record lists what changed.
 """
 
 from __future__ import annotations
@@ -89,6 +93,31 @@ def _with_plan(stack, plan: jax.Array):
     return oracle
 
 
+def apply_settings(config, settings: list[str]) -> None:
+    """`KEY=VALUE` entries (dotted keys into the experiment ConfigDict) onto `config`, in place,
+    each value cast to the type of the entry it replaces; an unknown key is an error."""
+    for setting in settings:
+        key, sep, text = setting.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects KEY=VALUE, got {setting!r}")
+        *parents, name = key.split(".")
+        node = config
+        for part in parents:
+            node = node[part] if part in node else None
+            if node is None:
+                raise ValueError(f"--set {key}: no such entry in the config")
+        if name not in node:
+            raise ValueError(f"--set {key}: no such entry in the config")
+        old = node[name]
+        if isinstance(old, bool):
+            if text.lower() not in ("true", "false"):
+                raise ValueError(f"--set {key}: expected true or false, got {text!r}")
+            value = text.lower() == "true"
+        else:
+            value = type(old)(text) if isinstance(old, (int, float, str)) else text
+        node[name] = value
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", required=True, help="experiment spec, as for dstacks run")
@@ -96,21 +125,26 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--states", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="", help="JSON file to write (default: print only)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config entry (planner settings apply to the stack)")
     args = parser.parse_args(argv)
     from dstacks_jax.checkpoints import load_checkpoint, stack_params
     from dstacks_jax.experiment.datasets import load_experiment_episodes
-    from dstacks_jax.experiment.evaluation import with_resolved_target
+    from dstacks_jax.experiment.evaluation import with_planner_settings, with_resolved_target
     from dstacks_jax.experiment.spec import load_experiment_config, parse_experiment
 
-    experiment, _ = parse_experiment(load_experiment_config(args.config))
+    config = load_experiment_config(args.config)
+    apply_settings(config, args.set)
+    experiment, stack_fields = parse_experiment(config)
     stack, state, _, meta = load_checkpoint(os.path.join(args.workdir, "checkpoints"))
+    stack, changed, _ = with_planner_settings(stack, stack_fields)
     episodes = load_experiment_episodes(experiment.data)
     experiment = with_resolved_target(experiment, stack, episodes)
     record = plan_quality(stack, stack_params(state, experiment.eval.use_ema), episodes,
                           experiment.eval.target_return, args.states, args.seed)
     record = {"command": " ".join(["python", "tools/plan_quality.py", *(argv or sys.argv[1:])]),
               "config": args.config, "step": meta["step"], "device": jax.devices()[0].device_kind,
-              **record}
+              "planner_changes": changed, **record}
     print(json.dumps(record, indent=2))
     if args.out:
         with open(args.out, "w") as f:
