@@ -574,7 +574,8 @@ TABLES = (
                  "(results/reproduction/diagnostics/). Training walker2d's seed 0 for 6,000 and "
                  "12,000 steps improves those plan errors but not the walker (8.0, then -0.2): "
                  "its plans still move half as far per step as the data "
-                 "(diagnostics/more_steps/).",
+                 "(diagnostics/more_steps/), a pace only the sampling temperature changes "
+                 "(diagnostics/plan_quality_settings/).",
                  _DATASET_NOTE),
           checks=(Claim("BC lands near the behaviour policy (the medium datasets, one policy "
                         "each)", near_behaviour("bc", "-medium", _LOCO_NAMES)),
