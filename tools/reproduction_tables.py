@@ -82,11 +82,11 @@ class Table:
     # in that column of this table (a wrong goal mode, other module kinds); None: no check.
     check_runs: Callable[[str, Sequence[str]], None] | None = None
 
-    def command(self, column: Column, dataset: str, root: str) -> str:
-        """`column`'s command for one dataset of this table, into `root`."""
-        arg = "ARG" if dataset == "DATASET" else self.arg(dataset)
-        return column.command.format(dataset=dataset, arg=arg, root=root,
-                                     budget=self.budget_name)
+    def command(self, column: Column, dataset: str, root: str, arg: str | None = None) -> str:
+        """`column`'s command for one dataset of this table, into `root`; `arg` replaces the
+        experiment argument of `dataset` (the commands section's placeholders)."""
+        return column.command.format(dataset=dataset, root=root, budget=self.budget_name,
+                                     arg=self.arg(dataset) if arg is None else arg)
 
 
 def _fmt(cell: dict | None) -> str:
@@ -365,6 +365,7 @@ _DATASET_NOTE = (
 
 # The architecture grid (the paper's Table 5): hopper-medium POMDP, every observation x reward x
 # action module kind (experiments/arch_grid.py); a column per combination.
+GRID_ROLES = ("observation", "reward", "action")  # the order of a grid key's kinds
 GRID_OBSERVATION_KINDS = ("diffusion", "transformer")
 GRID_REWARD_KINDS = GRID_ACTION_KINDS = ("diffusion", "transformer", "mlp")
 
@@ -385,7 +386,7 @@ GRID_TRAINED = (("diffusion", "diffusion", "diffusion"), ("transformer", "transf
 
 def grid_source(role: str, kind: str) -> str:
     """The trained grid cell whose `role` module is of `kind`."""
-    index = ("observation", "reward", "action").index(role)
+    index = GRID_ROLES.index(role)
     return grid_key(*next(c for c in GRID_TRAINED if c[index] == kind))
 
 
@@ -398,7 +399,7 @@ def _grid_column(o: str, r: str, a: str) -> Column:
     run = "{root}/{dataset}/" + key + "/seed_$s"
     modules = " ".join(f"--{role}_checkpoint {{root}}/{{dataset}}/{grid_source(role, kind)}/"
                        "seed_$s/checkpoints"
-                       for role, kind in (("observation", o), ("reward", r), ("action", a)))
+                       for role, kind in zip(GRID_ROLES, (o, r, a)))
     return Column(key, f"{o} / {r} / {a}",
                   f"for s in 0 1 2; do mkdir -p {run} && cp {{root}}/{{dataset}}/"
                   f"{grid_source('observation', o)}/seed_$s/data.json {run}/ && dstacks "
@@ -479,7 +480,7 @@ def goal_mode_check(multi_goal: bool) -> Callable[[str, Sequence[str]], None]:
 def grid_kinds_check(key: str, run_dirs: Sequence[str]) -> None:
     """Every run of a grid cell has the module kinds its column names (config.json's stack, as
     trained, or as assembled from other cells' modules)."""
-    expected = dict(zip(("observation", "reward", "action"), key.split("_")))
+    expected = dict(zip(GRID_ROLES, key.split("_")))
     for run in run_dirs:
         stack = _run_config(run)["stack"]
         found = {role: stack[role]["kind"] for role in expected}
@@ -948,7 +949,7 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
     lines += ["", "## Commands", "",
               "Each cell, with WORK a scratch folder (then `--collect WORK`):", "", "```bash"]
     for c in table.columns:
-        lines.append(table.command(c, "DATASET", f"WORK/{table.name}"))
+        lines.append(table.command(c, "DATASET", f"WORK/{table.name}", arg="ARG"))
     lines += ["```", "",
               "DATASET is the row's name; ARG is the experiment file's argument for it"
               + (f" ({table.arg_help})" if table.arg_help else "") + ".", ""]
