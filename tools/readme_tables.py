@@ -257,8 +257,10 @@ def gpu_train(root: str) -> str:
 # The paper's claims in the reproduction tables
 
 REPRODUCTION_FILES = ("results/reproduction/maze2d.json",
+                      "results/reproduction/maze2d-multigoal.json",
                       "results/reproduction/locomotion-mdp.json",
-                      "results/reproduction/locomotion-pomdp.json")
+                      "results/reproduction/locomotion-pomdp.json",
+                      "results/reproduction/arch-grid.json")
 
 
 def reproduction_claims(root: str) -> str:
