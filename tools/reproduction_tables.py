@@ -982,9 +982,14 @@ def build(runs_dir: str, out_dir: str, plots: bool = True,
             from dstacks_jax.envs.plots import plot_score_bars
 
             names = {c.key: c.label for c in table.columns}
-            bars = {f"{d}\n{names[k]}": (v["score_mean"], v["score_stderr"] or 0.0)
+            datasets = {d for d, _ in cells}
+            # One dataset (the architecture grid): name it once in the title, not on every bar.
+            only = datasets.pop() if len(datasets) == 1 else None
+            bars = {(names[k] if only else f"{d}\n{names[k]}"): (v["score_mean"],
+                                                                  v["score_stderr"] or 0.0)
                     for (d, k), v in cells.items()}
-            fig = plot_score_bars(bars, title=f"{table.name}: mean +- s.e. across seeds")
+            fig = plot_score_bars(bars, title=f"{table.name}{f' ({only})' if only else ''}: "
+                                              "mean +- s.e. across seeds")
             os.makedirs(out_dir, exist_ok=True)
             fig.savefig(os.path.join(out_dir, f"{table.name}.png"), dpi=100)
     for path, content in written.items():
