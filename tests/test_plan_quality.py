@@ -83,3 +83,15 @@ def test_settings_override_config_entries_with_their_types_and_reject_unknown_ke
                        ("temperature", "KEY=VALUE")):
         with pytest.raises(ValueError, match=match):
             pq.apply_settings(config, [bad])
+
+
+def test_a_pomdp_stack_is_measured_on_the_observations_its_env_shows(monkeypatch):
+    from dstacks_jax.experiment import datasets
+    from dstacks_jax.configs import EnvConfig, ExperimentConfig
+
+    full = synthetic_episodes(obs_dim=11, act_dim=3)
+    monkeypatch.setattr(datasets, "load_experiment_episodes", lambda data: full)
+    pomdp = ExperimentConfig(env=EnvConfig(name="hopper", pomdp="last2_velocity"))
+    # Hopper's POMDP hides its last two velocity dims; the stack was trained without them.
+    np.testing.assert_array_equal(pq.stack_episodes(pomdp).observations, full.observations[:, :9])
+    assert pq.stack_episodes(ExperimentConfig(env=EnvConfig(name="hopper"))) is full

@@ -118,6 +118,13 @@ def apply_settings(config, settings: list[str]) -> None:
         node[name] = value
 
 
+def stack_episodes(experiment):
+    """The experiment's dataset as its stack trained on it: a POMDP experiment's observations
+    without the dims its env hides, a compositional one's actions mapped (as `dstacks run`)."""
+    from dstacks_jax.experiment.datasets import adapt_dataset_to_env, load_experiment_episodes
+    return adapt_dataset_to_env(load_experiment_episodes(experiment.data), experiment)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", required=True, help="experiment spec, as for dstacks run")
@@ -129,7 +136,6 @@ def main(argv: list[str] | None = None) -> dict:
                         help="override a config entry (planner settings apply to the stack)")
     args = parser.parse_args(argv)
     from dstacks_jax.checkpoints import load_checkpoint, stack_params
-    from dstacks_jax.experiment.datasets import load_experiment_episodes
     from dstacks_jax.experiment.evaluation import with_planner_settings, with_resolved_target
     from dstacks_jax.experiment.spec import load_experiment_config, parse_experiment
 
@@ -138,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
     experiment, stack_fields = parse_experiment(config)
     stack, state, _, meta = load_checkpoint(os.path.join(args.workdir, "checkpoints"))
     stack, changed, _ = with_planner_settings(stack, stack_fields)
-    episodes = load_experiment_episodes(experiment.data)
+    episodes = stack_episodes(experiment)
     experiment = with_resolved_target(experiment, stack, episodes)
     record = plan_quality(stack, stack_params(state, experiment.eval.use_ema), episodes,
                           experiment.eval.target_return, args.states, args.seed)
