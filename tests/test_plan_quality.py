@@ -79,6 +79,7 @@ def test_settings_override_config_entries_with_their_types_and_reject_unknown_ke
     assert isinstance(diffusion.warm_start_steps, int)
     for bad, match in (("stack.observation.diffusion.tempo=1", "no such entry"),
                        ("stack.reward.kind=mlp", "no such entry"),
+                       ("stack.observation.diffusion.temperature.d=1", "no such entry"),
                        ("stack.observation.diffusion.use_guidance=maybe", "true or false"),
                        ("temperature", "KEY=VALUE")):
         with pytest.raises(ValueError, match=match):

@@ -36,6 +36,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 
@@ -100,22 +101,20 @@ def apply_settings(config, settings: list[str]) -> None:
         key, sep, text = setting.partition("=")
         if not sep:
             raise ValueError(f"--set expects KEY=VALUE, got {setting!r}")
-        *parents, name = key.split(".")
-        node = config
-        for part in parents:
-            node = node[part] if part in node else None
-            if node is None:
+        parts = key.split(".")
+        parent, node = None, config
+        for part in parts:
+            # A leaf has no entries (and `in` on a string would test for a substring).
+            if not isinstance(node, ml_collections.ConfigDict) or part not in node:
                 raise ValueError(f"--set {key}: no such entry in the config")
-        if name not in node:
-            raise ValueError(f"--set {key}: no such entry in the config")
-        old = node[name]
-        if isinstance(old, bool):
+            parent, node = node, node[part]
+        if isinstance(node, bool):
             if text.lower() not in ("true", "false"):
                 raise ValueError(f"--set {key}: expected true or false, got {text!r}")
             value = text.lower() == "true"
         else:
-            value = type(old)(text) if isinstance(old, (int, float, str)) else text
-        node[name] = value
+            value = type(node)(text) if isinstance(node, (int, float, str)) else text
+        parent[parts[-1]] = value
 
 
 def stack_episodes(experiment):
