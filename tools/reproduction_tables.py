@@ -988,8 +988,8 @@ def build(runs_dir: str, out_dir: str, plots: bool = True,
             bars = {(names[k] if only else f"{d}\n{names[k]}"): (v["score_mean"],
                                                                   v["score_stderr"] or 0.0)
                     for (d, k), v in cells.items()}
-            fig = plot_score_bars(bars, title=f"{table.name}{f' ({only})' if only else ''}: "
-                                              "mean +- s.e. across seeds")
+            name = f"{table.name} ({only})" if only else table.name
+            fig = plot_score_bars(bars, title=f"{name}: mean +- s.e. across seeds")
             os.makedirs(out_dir, exist_ok=True)
             fig.savefig(os.path.join(out_dir, f"{table.name}.png"), dpi=100)
     for path, content in written.items():
