@@ -257,6 +257,7 @@ def gpu_train(root: str) -> str:
 # The paper's claims in the reproduction tables
 
 REPRODUCTION_FILES = ("results/reproduction/maze2d.json",
+                      "results/reproduction/maze2d-gpu.json",
                       "results/reproduction/maze2d-multigoal.json",
                       "results/reproduction/locomotion-mdp.json",
                       "results/reproduction/locomotion-pomdp.json",
@@ -274,7 +275,7 @@ def reproduction_claims(root: str) -> str:
             raise TableError(f"{path}: a claim lacks {e}") from e
         body += [[f"[{table}](results/reproduction/{table}.md)", claim, f"**{status}**",
                   evidence.replace("|", "/")] for claim, status, evidence in claims]
-    header = ["table", "the paper's claim", "at budget=cpu", "numbers"]
+    header = ["table", "the paper's claim", "at the table's budget", "numbers"]
     return (_table(header, body) + "\nEach claim as `tools/reproduction_tables.py` marks it "
             "from the committed runs; " + ", ".join(f"`{p}`" for p in REPRODUCTION_FILES)
             + ".\n")
