@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from typing import Callable, Sequence
 
 import jax
@@ -187,7 +188,7 @@ def fit_seeds(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, 
     written as `fit` writes its own (checkpoints/, metrics.jsonl, tensorboard/). Resuming needs
     every directory of the group at a common checkpoint step (seeds are saved one after another,
     so after an interruption between them the group resumes from the last step all of them
-    hold). seeds: labels of the seeds in messages (default 0..S-1). on_log(index, record) gets
+    hold; stopped between its seeds' first saves, it starts again from step 0). seeds: labels of the seeds in messages (default 0..S-1). on_log(index, record) gets
     each seed's record. Returns the seed-stacked TrainState (leaves [S, ...]).
     """
     validate_train(cfg)
@@ -260,22 +261,49 @@ def _initial_seed_states(stack, cfg, keys, checkpoint_dirs) -> TrainState:
     if all(s is None for s in steps):
         return init_seed_states(stack, cfg, keys)
     missing = [d for d, s in zip(checkpoint_dirs, steps) if s is None]
+    saved = [(d, s) for d, s in zip(checkpoint_dirs, steps) if s is not None]
     if missing:
-        raise TrainingError(
-            f"{missing[0]} holds no checkpoint while other seeds of the group do; resume the "
-            f"seeds that trained together as one group, or start the others in another run")
+        if not _interrupted_first_save(stack, cfg, saved):
+            raise TrainingError(
+                f"{missing[0]} holds no checkpoint while other seeds of the group do; resume "
+                f"the seeds that trained together as one group, or start the others in another "
+                f"run")
+        # The group stopped while saving its first checkpoints: the step every seed reached
+        # is 0, so the group starts again, as it redoes the steps after a later common step.
+        for directory, _ in saved:
+            delete_steps_after(directory, 0)
+        warnings.warn(f"{len(missing)} of {len(steps)} seeds stopped before their first "
+                      f"checkpoint (step {cfg.checkpoint_every}); the group trains again from "
+                      f"step 0", stacklevel=3)
+        return init_seed_states(stack, cfg, keys)
     common = min(steps)
     states = []
     for directory in checkpoint_dirs:
         if not os.path.isdir(os.path.join(directory, str(common))):  # orbax's step folders
             raise TrainingError(f"{directory} has no checkpoint at step {common}, the last step "
                                 f"every seed of the group reached; resume the seeds separately")
-        saved_stack, state, _, _ = load_checkpoint(directory, common)
-        if to_dict(saved_stack.config) != to_dict(stack.config):
-            raise TrainingError(
-                f"{directory} holds a different stack configuration; resuming would mix runs. "
-                f"Use another work directory or --overwrite.")
-        states.append(state)
+        states.append(_load_same_run(directory, common, stack))
     for directory in checkpoint_dirs:
         delete_steps_after(directory, common)  # the group redoes them
     return stack_seed_states(states)
+
+
+def _load_same_run(directory: str, step: int, stack) -> TrainState:
+    """The TrainState saved in `directory` at `step`, refused if another stack saved it."""
+    saved_stack, state, _, _ = load_checkpoint(directory, step)
+    if to_dict(saved_stack.config) != to_dict(stack.config):
+        raise TrainingError(
+            f"{directory} holds a different stack configuration; resuming would mix runs. "
+            f"Use another work directory or --overwrite.")
+    return state
+
+
+def _interrupted_first_save(stack, cfg, saved: Sequence[tuple[str, int]]) -> bool:
+    """Whether the seeds that hold checkpoints hold only the group's first intermediate one
+    (step checkpoint_every < steps) of this stack: a group stopped between its seeds' first
+    saves. A seed holding a later step, or a final one, trained in another run, so it is kept."""
+    if cfg.checkpoint_every >= cfg.steps or any(s != cfg.checkpoint_every for _, s in saved):
+        return False
+    for directory, step in saved:
+        _load_same_run(directory, step, stack)  # raises for another run's checkpoints
+    return True

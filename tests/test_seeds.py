@@ -108,6 +108,31 @@ def test_seed_group_refuses_mixed_or_unsupported_groups(tmp_path, key):
         fit_seeds(stack, cfg, dataset, _keys([0, 1]), [str(tmp_path / "e")] * 2)
 
 
+def test_a_group_stopped_during_its_first_save_starts_again(tmp_path):
+    """Seed 0 saved the group's first checkpoint (step 2 of 4), seed 1 had not when the process
+    stopped: the group restarts from step 0 and trains as a fresh group does. A seed whose
+    checkpoint is not the group's first is refused, not deleted."""
+    stack, dataset, cfg = _setup(steps=4, log_every=2, checkpoint_every=2)
+    fresh_dirs = [str(tmp_path / "fresh" / f"seed_{s}") for s in (0, 1)]
+    fresh = fit_seeds(stack, cfg, dataset, _keys([0, 1]), fresh_dirs)
+    dirs = [str(tmp_path / "cut" / f"seed_{s}") for s in (0, 1)]
+    fit(stack, dataclasses.replace(cfg, steps=2), dataset, jax.random.PRNGKey(0), dirs[0])
+    with pytest.warns(UserWarning, match="1 of 2 seeds stopped before their first checkpoint"):
+        restarted = fit_seeds(stack, cfg, dataset, _keys([0, 1]), dirs)
+    _assert_close(restarted, fresh)
+    for directory in dirs:
+        assert checkpoints.latest_step(os.path.join(directory, "checkpoints")) == 4
+        steps = [json.loads(line)["step"]
+                 for line in open(os.path.join(directory, "metrics.jsonl"))]
+        assert steps == [2, 4]
+    # A seed at a later step than the first save trained in another run: kept, and refused.
+    later = [str(tmp_path / "later" / f"seed_{s}") for s in (0, 1)]
+    fit(stack, cfg, dataset, jax.random.PRNGKey(0), later[0])  # at step 4
+    with pytest.raises(TrainingError, match="holds no checkpoint while other seeds"):
+        fit_seeds(stack, dataclasses.replace(cfg, steps=6), dataset, _keys([0, 1]), later)
+    assert checkpoints.latest_step(os.path.join(later[0], "checkpoints")) == 4
+
+
 def test_a_diverging_seed_is_named(tmp_path):
     stack, dataset, cfg = _setup()
     poisoned = dataset.replace(rewards=dataset.rewards.at[:].set(jnp.nan))
