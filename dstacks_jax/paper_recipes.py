@@ -198,17 +198,20 @@ def apply_locomotion_cpu_model(config: ml_collections.ConfigDict,
 # The config argument: "positional,...,key=value,..."
 
 
-def _parse_value(key: str, text: str, default: Any) -> Any:
-    if isinstance(default, bool):
+def cast_like(key: str, text: str, like: Any) -> Any:
+    """`text` as the type of `like`, the value it replaces: bool (true / false / 1 / 0), int,
+    float; any other type keeps the text. key names the entry in the error of a bad value."""
+    if isinstance(like, bool):  # before int: a bool is an int
         lowered = text.lower()
         if lowered not in ("true", "false", "1", "0"):
             raise ValueError(f"{key}: expected true or false, got {text!r}")
         return lowered in ("true", "1")
-    if isinstance(default, float):
-        try:
-            return float(text)
-        except ValueError:
-            raise ValueError(f"{key}: expected a number, got {text!r}") from None
+    for kind, expected in ((int, "an integer"), (float, "a number")):
+        if isinstance(like, kind):
+            try:
+                return kind(text)
+            except ValueError:
+                raise ValueError(f"{key}: expected {expected}, got {text!r}") from None
     return text
 
 
@@ -216,8 +219,9 @@ def parse_arg(arg: str, positional: tuple[str, ...], defaults: Mapping[str, Any]
     """Parses a get_config argument such as "hopper-medium,pomdp=true,budget=0.01".
 
     Items without '=' fill `positional` in order; `key=value` items set any key of `defaults`,
-    converted to the type of its default (bool: true/false/1/0, float, str). Every key of
-    `defaults` not given keeps its default; a positional name without a default is required.
+    converted to the type of its default (`cast_like`: bool true/false/1/0, int, float, str).
+    Every key of `defaults` not given keeps its default; a positional name without a default is
+    required.
     """
     values = dict(defaults)
     items = [item.strip() for item in arg.split(",") if item.strip()] if arg else []
@@ -226,7 +230,7 @@ def parse_arg(arg: str, positional: tuple[str, ...], defaults: Mapping[str, Any]
         raise ValueError(f"config argument {arg!r}: expected at most {len(positional)} positional "
                          f"values {list(positional)}, got {given_positional}")
     for name, text in zip(positional, given_positional):
-        values[name] = _parse_value(name, text, defaults.get(name, ""))
+        values[name] = cast_like(name, text, defaults.get(name, ""))
     for item in items:
         if "=" not in item:
             continue
@@ -234,7 +238,7 @@ def parse_arg(arg: str, positional: tuple[str, ...], defaults: Mapping[str, Any]
         if key not in defaults:
             raise ValueError(f"config argument {arg!r}: unknown key {key!r}; known keys: "
                              f"{sorted(defaults)}")
-        values[key] = _parse_value(key, text, defaults[key])
+        values[key] = cast_like(key, text, defaults[key])
     missing = [name for name in positional if name not in values]
     if missing:
         raise ValueError(f"config argument {arg!r}: missing {missing} (expected "

@@ -277,6 +277,20 @@ def test_bad_arguments_name_the_offending_value(name, arg, needle):
         get_config(name, arg)
 
 
+def test_argument_values_take_their_defaults_types():
+    from dstacks_jax.paper_recipes import cast_like, parse_arg
+
+    args = parse_arg("a,flag=1,rate=0.5,count=3", ("name",),
+                     {"flag": False, "rate": 1.0, "count": 2, "label": "x"})
+    assert args == {"name": "a", "flag": True, "rate": 0.5, "count": 3, "label": "x"}
+    assert isinstance(args["count"], int) and cast_like("k", "text", (1, 2)) == "text"
+    for text, like, needle in (("1.5", 4, "k: expected an integer"),
+                               ("yes", True, "k: expected true or false"),
+                               ("fast", 0.1, "k: expected a number")):
+        with pytest.raises(ValueError, match=needle):
+            cast_like("k", text, like)
+
+
 def shrink(config):
     """The same experiment at tiny sizes (the files keep the paper's sizes)."""
     config = copy.deepcopy(config)

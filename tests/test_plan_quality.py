@@ -81,6 +81,7 @@ def test_settings_override_config_entries_with_their_types_and_reject_unknown_ke
                        ("stack.reward.kind=mlp", "no such entry"),
                        ("stack.observation.diffusion.temperature.d=1", "no such entry"),
                        ("stack.observation.diffusion.use_guidance=maybe", "true or false"),
+                       ("stack.observation.diffusion.warm_start_steps=2.5", "an integer"),
                        ("temperature", "KEY=VALUE")):
         with pytest.raises(ValueError, match=match):
             pq.apply_settings(config, [bad])

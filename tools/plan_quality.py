@@ -39,6 +39,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from dstacks_jax import paper_recipes
+
 
 def plan_quality(stack, params: dict, episodes, target_return: float | None,
                  num_states: int = 32, seed: int = 0) -> dict:
@@ -108,13 +110,7 @@ def apply_settings(config, settings: list[str]) -> None:
             if not isinstance(node, ml_collections.ConfigDict) or part not in node:
                 raise ValueError(f"--set {key}: no such entry in the config")
             parent, node = node, node[part]
-        if isinstance(node, bool):
-            if text.lower() not in ("true", "false"):
-                raise ValueError(f"--set {key}: expected true or false, got {text!r}")
-            value = text.lower() == "true"
-        else:
-            value = type(node)(text) if isinstance(node, (int, float, str)) else text
-        parent[parts[-1]] = value
+        parent[parts[-1]] = paper_recipes.cast_like(f"--set {key}", text, node)
 
 
 def stack_episodes(experiment):
