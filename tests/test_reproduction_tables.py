@@ -124,8 +124,10 @@ def test_leaving_the_goal_fails_the_detour_claim_without_a_comparison_cell(tmp_p
     assert _claims(record)["progressive conditioning removes the Maze2D detour"] == "did not hold"
 
 
-def _cell(score: float) -> dict:
-    return {"score_mean": score, "score_stderr": 1.0, "num_seeds": 3}
+def _cell(score: float, sha256: str | None = "a" * 64, device: str = "cpu") -> dict:
+    files = [] if sha256 is None else [{"sha256": sha256, "episodes": 100}]
+    return {"score_mean": score, "score_stderr": 1.0, "num_seeds": 3, "data_files": files,
+            "data_unrecorded": 0 if files else 3, "devices": [device]}
 
 
 def test_baseline_checks_compare_with_the_behaviour_policy_and_bc():
@@ -199,6 +201,31 @@ def test_the_ordering_ablation_compares_the_papers_order_with_rewards_first():
     cells[("hopper-medium", "stack_rsa")] = _cell(19.0)  # 1.0 apart: within 1.4
     assert claim.check(cells) == ("held", "average over hopper-medium: 20.0 vs 19.0; difference "
                                   "+1.0 +- 1.4 (within one standard error: a weak verdict)")
+
+
+@pytest.mark.parametrize("table_name", ["locomotion-mdp", "locomotion-pomdp"])
+def test_the_ablation_claims_compare_only_cells_trained_on_the_same_data(table_name):
+    table = next(t for t in rt.TABLES if t.name == table_name)
+    claim = next(c for c in table.claims if c.text == "reward modelling helps")
+    cells = {("hopper-medium", "stack"): _cell(20.0),
+             ("hopper-medium", "stack_no_reward"): _cell(10.0),
+             # another file (another machine generated it): left out, though it would flip it
+             ("walker2d-medium", "stack"): _cell(0.0),
+             ("walker2d-medium", "stack_no_reward"): _cell(50.0, sha256="b" * 64)}
+    status, why = claim.check(cells)
+    assert status == "held"
+    assert why.startswith("average over hopper-medium: 20.0 vs 10.0")
+    assert why.endswith("left out, trained on different files or devices: walker2d-medium")
+    # A file unrecorded: counted when both cells trained on one device, and said so.
+    cells[("walker2d-medium", "stack")] = _cell(0.0, sha256=None)
+    cells[("walker2d-medium", "stack_no_reward")] = _cell(50.0)
+    status, why = claim.check(cells)
+    assert status == "did not hold" and "hopper-medium, walker2d-medium: 10.0 vs 30.0" in why
+    assert why.endswith("a file unrecorded but both trained on the same device: walker2d-medium")
+    cells[("walker2d-medium", "stack_no_reward")] = _cell(50.0, device="NVIDIA H200")
+    assert claim.check(cells)[0] == "held"
+    del cells[("hopper-medium", "stack_no_reward")]
+    assert claim.check(cells)[0] == "not run"
 
 
 def test_goal_schedule_variants_evaluate_copies_of_the_stack_cell():

@@ -115,16 +115,51 @@ def beats_everywhere(a: str, b: str, names: dict) -> Callable[[dict], tuple[str,
     return check
 
 
-def average_at_least(a: str, b: str, names: dict) -> Callable[[dict], tuple[str, str]]:
+def _one_file(cell: dict) -> str | None:
+    """The sha256 of the one file every seed of `cell` trained on, or None (unrecorded or
+    mixed)."""
+    files = cell.get("data_files") or []
+    if len(files) != 1 or cell.get("data_unrecorded"):
+        return None
+    return files[0]["sha256"]
+
+
+def _same_data(x: dict, y: dict) -> str | None:
+    """Whether cells `x` and `y` trained on the same file: "file" (the same recorded file),
+    "device" (a file unrecorded, both cells trained on one and the same device: counted, and
+    the claim's text names the dataset) or None (different or mixed files or devices)."""
+    if _one_file(x) is not None and _one_file(y) is not None:
+        return "file" if _one_file(x) == _one_file(y) else None
+    if len(x.get("devices", [])) == 1 and x["devices"] == y.get("devices"):
+        return "device"
+    return None
+
+
+def average_at_least(a: str, b: str, names: dict, same_data: bool = False
+                     ) -> Callable[[dict], tuple[str, str]]:
+    """`a`'s average over the datasets with both cells is at least `b`'s. same_data: only the
+    datasets where both cells trained on the same data count (`_same_data`; an ablation
+    changes one design choice, and another file or device moves a cell at this budget as far as
+    the effects measured), and the text names those left out."""
     def check(cells):
-        pairs = _pairs(cells, a, b)
+        pairs, left_out, by_device = _pairs(cells, a, b), [], []
+        if same_data:
+            left_out = [d for d, x, y in pairs if _same_data(x, y) is None]
+            by_device = [d for d, x, y in pairs if _same_data(x, y) == "device"]
+            pairs = [p for p in pairs if p[0] not in left_out]
+        skipped = (f"; left out, trained on different files or devices: {', '.join(left_out)}"
+                   if left_out else "")
+        if by_device:
+            skipped += (f"; a file unrecorded but both trained on the same device: "
+                        f"{', '.join(by_device)}")
         if not pairs:
-            return "not run", f"no dataset has both {names[a]} and {names[b]}"
+            return "not run", (f"no dataset has both {names[a]} and {names[b]}"
+                               + (" on the same file" if same_data else "") + skipped)
         mean_a = sum(x["score_mean"] for _, x, _ in pairs) / len(pairs)
         mean_b = sum(y["score_mean"] for _, _, y in pairs) / len(pairs)
         status = "held" if mean_a >= mean_b else "did not hold"
         return status, (f"average over {', '.join(d for d, _, _ in pairs)}: "
-                        f"{mean_a:.1f} vs {mean_b:.1f}" + _difference_noise(pairs))
+                        f"{mean_a:.1f} vs {mean_b:.1f}" + _difference_noise(pairs) + skipped)
     return check
 
 
@@ -318,9 +353,9 @@ LOCOMOTION_COLUMNS = (
     Column("stack_paper_target", "DS (the paper's target return)",
            "for s in 0 1 2; do mkdir -p {root}/{dataset}/stack_paper_target/seed_$s && cp -r "
            "{root}/{dataset}/stack/seed_$s/checkpoints {root}/{dataset}/stack/seed_$s/config.json "
-           "{root}/{dataset}/stack/seed_$s/metrics.jsonl {root}/{dataset}/stack_paper_target/"
-           "seed_$s/; done && dstacks evaluate --config experiments/locomotion.py:{arg},"
-           "budget={budget},target=paper --seeds 0,1,2 --workdir "
+           "{root}/{dataset}/stack/seed_$s/metrics.jsonl {root}/{dataset}/stack/seed_$s/data.json "
+           "{root}/{dataset}/stack_paper_target/seed_$s/; done && dstacks evaluate --config "
+           "experiments/locomotion.py:{arg},budget={budget},target=paper --seeds 0,1,2 --workdir "
            "{root}/{dataset}/stack_paper_target"),
     Column("stack_no_reward", "DS (no reward module)",
            "dstacks run --config experiments/locomotion.py:{arg},budget={budget} --seeds 0,1,2 "
@@ -348,6 +383,12 @@ LOCOMOTION_COLUMNS += (
            "--workdir {root}/{dataset}/dd_release_target/seed_$s; done"),
     *(_LOCO_BASELINES[m] for m in ("diffuser", "dt", "iql", "cql", "bc")))
 _LOCO_NAMES = {c.key: c.label for c in LOCOMOTION_COLUMNS}
+# The stack's ablations, each against the stack on the datasets where both trained on one file.
+_ABLATION_CLAIMS = (
+    Claim("reward modelling helps",
+          average_at_least("stack", "stack_no_reward", _LOCO_NAMES, same_data=True)),
+    Claim("ordering S, R, A is at least R, S, A",
+          average_at_least("stack", "stack_rsa", _LOCO_NAMES, same_data=True)))
 _LOCOMOTION_DATASETS = tuple(f"{e}-{d}" for e in ("hopper", "walker2d", "halfcheetah")
                              for d in ("medium", "medium-replay", "medium-expert"))
 
@@ -544,10 +585,7 @@ TABLES = (
                  average_at_least("stack", "dd", _LOCO_NAMES)),
            Claim("Decision Stacks is at least DD on the MDP average (DD at its release's "
                  "target return)", average_at_least("stack", "dd_release_target", _LOCO_NAMES)),
-           Claim("reward modelling helps", average_at_least("stack", "stack_no_reward",
-                                                            _LOCO_NAMES)),
-           Claim("ordering S, R, A is at least R, S, A",
-                 average_at_least("stack", "stack_rsa", _LOCO_NAMES))),
+           *_ABLATION_CLAIMS),
           arg=lambda dataset: dataset, arg_help="the dataset name",
           notes=("BC, IQL and CQL train for the table's optimiser steps; their papers' recipes "
                  "run 1M. An episode's length is in its eval.json: a policy that stands still "
@@ -593,7 +631,8 @@ TABLES = (
                  # Against the paper's baselines as trained: the columns that re-evaluate a
                  # cell's checkpoints at another target are settings, not methods, and would
                  # limit the average to the datasets that ran them.
-                 best_average("stack", list(_LOCO_BASELINES), _LOCO_NAMES))),
+                 best_average("stack", list(_LOCO_BASELINES), _LOCO_NAMES)),
+           *_ABLATION_CLAIMS),
           arg=lambda dataset: f"{dataset},pomdp=true", notes=(_DATASET_NOTE,),
           arg_help="the dataset name followed by ,pomdp=true"),
     Table("arch-grid", "Architecture grid: hopper-medium POMDP, 2 x 3 x 3 module kinds (the "
