@@ -68,6 +68,34 @@ def test_done_masks_stop_accumulation():
     assert res.score_stderr == pytest.approx(scores.std(ddof=1) / np.sqrt(3))
 
 
+def test_the_rollout_stops_once_every_episode_has_ended():
+    env = make("hopper", physics="cpu")
+    policy = Policy(init=lambda o, g, k: jnp.zeros(()),
+                    act=lambda s, o, g, k, r: (jnp.array([1.0, -1.0, 1.0]), s))
+    reported = []
+    fn = make_evaluate(policy, env, 3, max_steps=400, backend="cpu", return_trajectories=True,
+                       progress=lambda done, total: reported.append(done))
+    res = fn(jax.random.PRNGKey(0))
+    jax.effects_barrier()
+    longest = int(res.lengths.max())
+    assert longest < 100  # the constant torques topple every episode early
+    # Steps are reported every 8 of 400 while any episode runs, then the total once at the stop.
+    assert sorted(reported) == list(range(8, longest + 1, 8)) + [400]
+    traj = res.trajectories
+    assert traj.observations.shape[:2] == (3, 400)
+    obs = np.asarray(traj.observations)
+    for i, length in enumerate(res.lengths):
+        # After the stop the trajectories hold each episode's last observation, zero actions.
+        np.testing.assert_array_equal(obs[i, longest:],
+                                      np.broadcast_to(obs[i, -1], obs[i, longest:].shape))
+        assert (np.asarray(traj.actions)[i, longest:] == 0).all()
+        assert np.asarray(traj.dones)[i, length - 1:].all()
+    # The stop changes no return or length: a longer limit gives the same episodes.
+    longer = make_evaluate(policy, env, 3, max_steps=800, backend="cpu")(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(longer.lengths, res.lengths)
+    np.testing.assert_array_equal(longer.returns, res.returns)
+
+
 def test_policy_state_and_keys_are_threaded_per_episode():
     env = make("maze2d-umaze", physics="cpu")
 

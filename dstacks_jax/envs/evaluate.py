@@ -1,8 +1,9 @@
-"""Batched evaluation: N episodes in ONE jitted `lax.scan` over time.
+"""Batched evaluation: N episodes in ONE jitted loop over time.
 
 The policy is written unbatched and vmapped here; every step calls it once on the
 whole batch. Episodes that end (`state.done`) keep stepping inside the batch but stop
-accumulating reward and length (done-masks), so all shapes stay static.
+accumulating reward and length (done-masks), so all shapes stay static; the loop stops early
+once every episode of the batch has ended.
 
 Policies. A `Policy` holds its weights as constants of the compiled rollout (each new value
 compiles again). A `ParamPolicy` takes them as an argument: `make_evaluate` then returns
@@ -10,8 +11,8 @@ evaluate_fn(key, args), compiled once per shapes of `args`, and `make_sweep_eval
 batch of S args (e.g. target returns or guidance weights) as S x N episodes of one program.
 
 Physics backend ("auto" picks by platform, `choose_backend`):
-  * "mjx": MJX physics inside the scan (the GPU path);
-  * "cpu": MuJoCo C physics through `jax.pure_callback` inside the same scan, the
+  * "mjx": MJX physics inside the loop (the GPU path);
+  * "cpu": MuJoCo C physics through `jax.pure_callback` inside the same loop, the
     policy still jitted. Measured on the 2-core CPU (benchmarks/bench_envs.py,
     results/bench/bench_envs_cpu.json, random policy, 50-step scans, env steps/s):
       hopper  N=1/16/64/256: mjx 302 / 1,265 / 529 / 463;  cpu 4,934 / 9,987 / 14,598 / 14,745
@@ -25,7 +26,7 @@ Several devices (`devices=`). `devices=None` (the default) is the single-device
 path above. `devices="all"` (every device of `jax.devices()`) or a sequence of devices shards the
 episodes along their axis over a 1-D mesh (axis "episodes"): the per-episode reset, policy-init
 and per-step keys are drawn exactly as the single-device run draws them, placed with a
-`NamedSharding`, and one `shard_map` runs the same scan on each device's slice, so the results
+`NamedSharding`, and one `shard_map` runs the same loop on each device's slice, so the results
 equal the single-device run's within float tolerance. Returns / lengths come back as host arrays
 of shape [N]; trajectories are global [N, ...] jax.Arrays (sharded over the mesh when N is a
 multiple of the device count). Rules:
@@ -160,15 +161,23 @@ def _with_backend(env, backend: str):
     return env
 
 
-def _scan_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: jax.Array,
+def _run_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: jax.Array,
                    keys_at: Callable, xs: Any, keep_traj: bool,
                    report: Callable[[jax.Array], None], args: Any = (),
                    args_axes: Any = None):
-    """The rollout of M = len(reset_keys) episodes as one lax.scan over `xs` (one entry per
-    step); keys_at(x) -> (t, [M] policy keys of step t). `args` go to the policy, vmapped over
-    episodes with `args_axes` (None: shared by all). Returns (returns [M], lengths [M],
-    Trajectories | None)."""
+    """The rollout of M = len(reset_keys) episodes as one loop over `xs` (one entry per step,
+    a leading axis of length T in every leaf); keys_at(x) -> (t, [M] policy keys of step t).
+    `args` go to the policy, vmapped over episodes with `args_axes` (None: shared by all).
+    Returns (returns [M], lengths [M], Trajectories | None).
+
+    The loop stops once every episode has ended (a `lax.while_loop` rather than a scan): the
+    steps left would add nothing to any return or length, and a policy that falls early would
+    otherwise pay for all T planning steps. The returns and lengths equal a full-length run's
+    exactly; in the trajectories, the steps after the stop hold the last observations, zero
+    actions and rewards and done = True (a full-length run holds physics stepped on past the
+    end there: neither means anything after an episode's end)."""
     m = reset_keys.shape[0]
+    num_steps = jax.tree.leaves(xs)[0].shape[0]
     act = jax.vmap(policy.act, in_axes=(args_axes, 0, 0, 0, 0, 0))
     env_step = jax.vmap(env.step)
     states = jax.vmap(env.reset)(reset_keys)
@@ -176,7 +185,7 @@ def _scan_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: j
     pstate = jax.vmap(policy.init, in_axes=(args_axes, 0, 0, 0))(args, states.obs, goals,
                                                                   init_keys)
 
-    def body(carry, x):
+    def step(carry, x):
         states, pstate, done, ret, length, previous_reward = carry
         t, keys = keys_at(x)
         actions, pstate = act(args, pstate, states.obs, goals, keys, previous_reward)
@@ -185,7 +194,7 @@ def _scan_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: j
         # where, not multiply: a diverged finished episode may hold NaNs.
         reward = jnp.where(alive, nxt.reward, 0.0)
         done_new = done | (nxt.done > 0)
-        out = (states.obs, actions, reward, done_new) if keep_traj else None
+        out = (states.obs, actions, reward, done_new)
         carry = (nxt, pstate, done_new, ret + reward, length + alive.astype(jnp.int32),
                  nxt.reward)
         report(t)
@@ -193,10 +202,38 @@ def _scan_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: j
 
     init = (states, pstate, jnp.zeros((m,), bool), jnp.zeros((m,), jnp.float32),
             jnp.zeros((m,), jnp.int32), jnp.zeros((m,), jnp.float32))
-    (_, _, _, returns, lengths, _), out = jax.lax.scan(body, init, xs)
+    # The trajectory buffers, [T, M, ...]; their shapes from one traced step.
+    out_shapes = jax.eval_shape(step, init, jax.tree.map(lambda a: a[0], xs))[1]
+    buffers = None
+    if keep_traj:
+        obs_shape, action_shape, reward_shape, done_shape = out_shapes
+        buffers = (jnp.zeros((num_steps,) + obs_shape.shape, obs_shape.dtype),
+                   jnp.zeros((num_steps,) + action_shape.shape, action_shape.dtype),
+                   jnp.zeros((num_steps,) + reward_shape.shape, reward_shape.dtype),
+                   jnp.ones((num_steps,) + done_shape.shape, done_shape.dtype))
+
+    def running(loop):
+        i, carry, _ = loop
+        return (i < num_steps) & ~jnp.all(carry[2])
+
+    def body(loop):
+        i, carry, buffers = loop
+        carry, out = step(carry, jax.tree.map(lambda a: a[i], xs))
+        if keep_traj:
+            buffers = jax.tree.map(lambda b, v: b.at[i].set(v), buffers, out)
+        return i + 1, carry, buffers
+
+    i, final, buffers = jax.lax.while_loop(running, body, (jnp.asarray(0), init, buffers))
+    # An early stop still reports the last step, so a progress bar closes at its total.
+    jax.lax.cond(i < num_steps, lambda: report(jnp.asarray(num_steps - 1)), lambda: None)
+    states, _, _, returns, lengths, _ = final
     traj = None
     if keep_traj:
-        obs, actions, rewards, dones = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out)
+        # The steps after an early stop: the last observation held (the buffers' zeros there).
+        obs = jnp.where((jnp.arange(num_steps) >= i).reshape((-1,) + (1,) * states.obs.ndim),
+                        states.obs[None], buffers[0])
+        obs, actions, rewards, dones = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1),
+                                                    (obs,) + buffers[1:])
         traj = Trajectories(obs, actions, rewards, dones, goals)
     return returns, lengths, traj
 
@@ -211,7 +248,7 @@ def _rollout_fn(policy: Policy | ParamPolicy, env, num_episodes: int, max_steps:
     def rollout(key: jax.Array, args: Any = ()):
         k_reset, k_init, k_act = jax.random.split(key, 3)
         keys_at = lambda t: (t, jax.random.split(jax.random.fold_in(k_act, t), n))
-        return _scan_episodes(policy, env, jax.random.split(k_reset, n),
+        return _run_episodes(policy, env, jax.random.split(k_reset, n),
                               jax.random.split(k_init, n), keys_at, jnp.arange(max_steps),
                               keep_traj, report, args)
 
@@ -243,7 +280,7 @@ def _sweep_size(args: Any, axes: Any) -> int:
 def _sweep_rollout_fn(policy: ParamPolicy, env, num_episodes: int, max_steps: int,
                       keep_traj: bool, axes: Any):
     """Returns rollout(key, args) -> (returns [S, N], lengths [S, N], Trajectories | None with
-    [S, N, ...] leaves): S sweep values x N episodes as S * N episodes of one scan. Every sweep
+    [S, N, ...] leaves): S sweep values x N episodes as S * N episodes of one loop. Every sweep
     value runs the same N episode keys (the same initial states and sampling noise), so the
     differences between values are the values' effect alone."""
     n = num_episodes
@@ -257,7 +294,7 @@ def _sweep_rollout_fn(policy: ParamPolicy, env, num_episodes: int, max_steps: in
         repeat = lambda sub: jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), sub)
         per_episode = jax.tree.map(lambda axis, sub: sub if axis is None else repeat(sub),
                                    axes, args, is_leaf=lambda x: x is None)
-        returns, lengths, traj = _scan_episodes(
+        returns, lengths, traj = _run_episodes(
             policy, env, tile(jax.random.split(k_reset, n)), tile(jax.random.split(k_init, n)),
             keys_at, jnp.arange(max_steps), keep_traj, lambda t: None, per_episode, axes)
         unflatten = lambda x: jnp.reshape(x, (s, n) + x.shape[1:])
@@ -268,7 +305,7 @@ def _sweep_rollout_fn(policy: ParamPolicy, env, num_episodes: int, max_steps: in
 
 def _progress_reporter(progress: Callable[[int, int], None] | None, max_steps: int
                        ) -> Callable[[jax.Array], None]:
-    """report(t) inside the scan: progress(t + 1, max_steps) on the host about 50 times per
+    """report(t) inside the loop: progress(t + 1, max_steps) on the host about 50 times per
     rollout (a `jax.debug.callback` under `lax.cond`); nothing at all when progress is None."""
     if progress is None:
         return lambda t: None
@@ -324,7 +361,7 @@ def make_evaluate(policy: Policy | ParamPolicy, env, num_episodes: int, *,
     devices: None (one device, the default), "all" or a sequence of devices to shard the
     episodes over (see the module docstring).
     progress: optional host callback progress(steps_done, max_steps), called from inside the
-    jitted scan about 50 times per rollout (possibly out of order); results are unchanged.
+    jitted loop about 50 times per rollout (possibly out of order); results are unchanged.
     Single-device path only for now (ignored with `devices`).
     evaluate_fn.precompile(key) -> seconds: compiles ahead of time (one device or sharded), so
     that the next call times the rollout alone.
@@ -401,7 +438,7 @@ def evaluate(policy: Policy, env, num_episodes: int, key: jax.Array, *,
              max_steps: int | None = None, backend: str = "auto",
              return_trajectories: bool = False,
              devices: Sequence[jax.Device] | str | None = None) -> EvalResult:
-    """Runs `num_episodes` episodes of `policy` in `env` in one jitted scan.
+    """Runs `num_episodes` episodes of `policy` in `env` in one jitted loop.
 
     backend: "auto" | "mjx" | "cpu" (see module docstring). max_steps defaults to
     env.episode_length. devices: None (one device) | "all" | a sequence of devices to shard
@@ -478,14 +515,14 @@ def _episode_keys_fn(num_episodes: int, padded: int, max_steps: int):
 
 def _local_rollout_fn(policy: Policy | ParamPolicy, env, max_steps: int, keep_traj: bool):
     """rollout(reset_keys [M], init_keys [M], step_keys [M, T], args) -> (returns [M],
-    lengths [M], Trajectories | None): the single-device scan on one device's M episodes, its
+    lengths [M], Trajectories | None): the single-device loop on one device's M episodes, its
     keys given instead of drawn, the policy's args replicated."""
     policy = as_param_policy(policy)
 
     def rollout(reset_keys: jax.Array, init_keys: jax.Array, step_keys: jax.Array,
                 args: Any = ()):
         xs = (jnp.arange(max_steps), jnp.swapaxes(step_keys, 0, 1))
-        return _scan_episodes(policy, env, reset_keys, init_keys, lambda x: x, xs, keep_traj,
+        return _run_episodes(policy, env, reset_keys, init_keys, lambda x: x, xs, keep_traj,
                               lambda t: None, args)
 
     return rollout
