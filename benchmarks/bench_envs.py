@@ -1,6 +1,6 @@
 """Env steps per second of batched evaluation vs number of seeds, per physics backend.
 
-Runs `dstacks_jax.envs.make_evaluate` (one jitted lax.scan over time, a random-action
+Runs `dstacks_jax.envs.make_evaluate` (one jitted loop over time, a random-action
 policy vmapped over the batch) for each env x backend x batch size, after a warm-up
 call that compiles; reports the median of repeats and writes JSON.
 
@@ -53,8 +53,9 @@ def bench_one(env_name: str, backend: str, num_envs: int, steps: int, repeats: i
     from dstacks_jax.envs import make, make_evaluate
 
     env = make(env_name, physics=backend)
+    # stop_when_done off: a random hopper falls early, and the rate counts all `steps` steps.
     fn = make_evaluate(_random_policy(env.action_size), env, num_envs, max_steps=steps,
-                       backend=backend)
+                       backend=backend, stop_when_done=False)
     t0 = time.perf_counter()
     fn(jax.random.PRNGKey(0))  # EvalResult holds host numpy: the call has finished
     compile_s = time.perf_counter() - t0

@@ -129,8 +129,10 @@ def eval_row(params: Any, normalizers, env, method: str, episodes: int, max_step
     """One timed evaluation of the stack with sampler `method`."""
     cfg = common.stack_config(method)
     policy = DecisionStack(cfg, normalizers).as_policy(params, eval_option("target_return"))
+    # All max_steps steps run (an untrained stack falls early): the rates divide by them.
     program = rollout_program(policy, env, episodes, max_steps=max_steps,
-                              backend=eval_option("eval_backend"), devices=devices)
+                              backend=eval_option("eval_backend"), devices=devices,
+                              stop_when_done=False)
     timing, (returns, lengths, _) = time_rollout(program, key, eval_option("eval_repeats"))
     run_s, full = timing.median_s, env.episode_length
     step_s = run_s / max_steps

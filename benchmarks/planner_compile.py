@@ -67,7 +67,8 @@ def main(argv) -> None:
     checkpoints = {"A": common.random_params(stack.init_params, seed=0),
                    "B": common.random_params(stack.init_params, seed=1)}
     key = jax.random.PRNGKey(0)
-    kw = dict(max_steps=FLAGS.bench_steps, backend="cpu")
+    # Every variant runs all bench_steps steps, whenever its episodes end.
+    kw = dict(max_steps=FLAGS.bench_steps, backend="cpu", stop_when_done=False)
     modes = common.str_list(FLAGS.bench_modes)
     rows = []
     for mode in modes:

@@ -62,8 +62,9 @@ def retention_rows(stack: DecisionStack, params: Any, env, num_episodes: int, se
     rows = []
     for method in samplers:
         variant = with_sampler(stack, method)
+        # All max_steps steps run for every sampler, so their timings compare.
         run = make_evaluate(variant.as_policy(params, target_return), env, num_episodes,
-                            max_steps=max_steps)
+                            max_steps=max_steps, stop_when_done=False)
         key = jax.random.PRNGKey(seed)
         compile_s = run.precompile(key)
         start = time.perf_counter()

@@ -90,10 +90,18 @@ def test_the_rollout_stops_once_every_episode_has_ended():
                                       np.broadcast_to(obs[i, -1], obs[i, longest:].shape))
         assert (np.asarray(traj.actions)[i, longest:] == 0).all()
         assert np.asarray(traj.dones)[i, length - 1:].all()
-    # The stop changes no return or length: a longer limit gives the same episodes.
+    # The stop changes no return or length: a longer limit gives the same episodes, and so does
+    # the full-length loop (stop_when_done=False, for timings of a fixed number of steps).
     longer = make_evaluate(policy, env, 3, max_steps=800, backend="cpu")(jax.random.PRNGKey(0))
     np.testing.assert_array_equal(longer.lengths, res.lengths)
     np.testing.assert_array_equal(longer.returns, res.returns)
+    reported.clear()
+    full = make_evaluate(policy, env, 3, max_steps=400, backend="cpu", stop_when_done=False,
+                         progress=lambda done, total: reported.append(done))(jax.random.PRNGKey(0))
+    jax.effects_barrier()
+    assert sorted(reported) == list(range(8, 401, 8))
+    np.testing.assert_array_equal(full.lengths, res.lengths)
+    np.testing.assert_array_equal(full.returns, res.returns)
 
 
 def test_policy_state_and_keys_are_threaded_per_episode():

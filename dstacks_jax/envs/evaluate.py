@@ -164,13 +164,14 @@ def _with_backend(env, backend: str):
 def _run_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: jax.Array,
                    keys_at: Callable, xs: Any, keep_traj: bool,
                    report: Callable[[jax.Array], None], args: Any = (),
-                   args_axes: Any = None):
+                   args_axes: Any = None, stop_when_done: bool = True):
     """The rollout of M = len(reset_keys) episodes as one loop over `xs` (one entry per step,
     a leading axis of length T in every leaf); keys_at(x) -> (t, [M] policy keys of step t).
     `args` go to the policy, vmapped over episodes with `args_axes` (None: shared by all).
     Returns (returns [M], lengths [M], Trajectories | None).
 
-    The loop stops once every episode has ended (a `lax.while_loop` rather than a scan): the
+    The loop stops once every episode has ended (a `lax.while_loop` rather than a scan; unless
+    `stop_when_done` is False, for timings of a fixed number of steps): the
     steps left would add nothing to any return or length, and a policy that falls early would
     otherwise pay for all T planning steps. The returns and lengths equal a full-length run's
     exactly; in the trajectories, the steps after the stop hold the last observations, zero
@@ -214,7 +215,7 @@ def _run_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: ja
 
     def running(loop):
         i, carry, _ = loop
-        return (i < num_steps) & ~jnp.all(carry[2])
+        return (i < num_steps) & ~(stop_when_done & jnp.all(carry[2]))
 
     def body(loop):
         i, carry, buffers = loop
@@ -239,7 +240,8 @@ def _run_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: ja
 
 
 def _rollout_fn(policy: Policy | ParamPolicy, env, num_episodes: int, max_steps: int,
-                keep_traj: bool, progress: Callable[[int, int], None] | None = None):
+                keep_traj: bool, progress: Callable[[int, int], None] | None = None,
+                stop_when_done: bool = True):
     """Returns rollout(key, args=()) -> (returns [N], lengths [N], Trajectories | None)."""
     n = num_episodes
     report = _progress_reporter(progress, max_steps)
@@ -249,8 +251,8 @@ def _rollout_fn(policy: Policy | ParamPolicy, env, num_episodes: int, max_steps:
         k_reset, k_init, k_act = jax.random.split(key, 3)
         keys_at = lambda t: (t, jax.random.split(jax.random.fold_in(k_act, t), n))
         return _run_episodes(policy, env, jax.random.split(k_reset, n),
-                              jax.random.split(k_init, n), keys_at, jnp.arange(max_steps),
-                              keep_traj, report, args)
+                             jax.random.split(k_init, n), keys_at, jnp.arange(max_steps),
+                             keep_traj, report, args, stop_when_done=stop_when_done)
 
     return rollout
 
@@ -352,8 +354,8 @@ def make_evaluate(policy: Policy | ParamPolicy, env, num_episodes: int, *,
                   max_steps: int | None = None, backend: str = "auto",
                   return_trajectories: bool = False,
                   devices: Sequence[jax.Device] | str | None = None,
-                  progress: Callable[[int, int], None] | None = None
-                  ) -> Callable[..., EvalResult]:
+                  progress: Callable[[int, int], None] | None = None,
+                  stop_when_done: bool = True) -> Callable[..., EvalResult]:
     """Builds (and jits once) evaluate_fn(key, args=()) -> EvalResult; reuse it to avoid
     recompiles. `args` is the ParamPolicy's argument (a Policy takes none): a traced argument of
     the compiled rollout, so new values of the same shapes do not compile again.
@@ -363,18 +365,21 @@ def make_evaluate(policy: Policy | ParamPolicy, env, num_episodes: int, *,
     progress: optional host callback progress(steps_done, max_steps), called from inside the
     jitted loop about 50 times per rollout (possibly out of order); results are unchanged.
     Single-device path only for now (ignored with `devices`).
+    stop_when_done: the rollout stops once every episode has ended (the default; the same
+    returns and lengths); False runs all max_steps steps, for benchmarks that time a fixed
+    number of steps.
     evaluate_fn.precompile(key) -> seconds: compiles ahead of time (one device or sharded), so
     that the next call times the rollout alone.
     """
     if devices is not None:
         return _make_sharded_evaluate(policy, env, num_episodes, max_steps=max_steps,
                                       backend=backend, return_trajectories=return_trajectories,
-                                      devices=devices)
+                                      devices=devices, stop_when_done=stop_when_done)
     max_steps = _checked_steps(env, num_episodes, max_steps)
     physics = _auto_backend(backend, env, num_episodes)
     env = _with_backend(env, physics)
     rollout = jax.jit(_rollout_fn(policy, env, num_episodes, max_steps, return_trajectories,
-                                  progress))
+                                  progress, stop_when_done))
     name = getattr(env, "name", "")
 
     run_rollout = rollout  # the jitted function, or its ahead-of-time executable once compiled
@@ -513,7 +518,8 @@ def _episode_keys_fn(num_episodes: int, padded: int, max_steps: int):
     return keys
 
 
-def _local_rollout_fn(policy: Policy | ParamPolicy, env, max_steps: int, keep_traj: bool):
+def _local_rollout_fn(policy: Policy | ParamPolicy, env, max_steps: int, keep_traj: bool,
+                      stop_when_done: bool = True):
     """rollout(reset_keys [M], init_keys [M], step_keys [M, T], args) -> (returns [M],
     lengths [M], Trajectories | None): the single-device loop on one device's M episodes, its
     keys given instead of drawn, the policy's args replicated."""
@@ -523,7 +529,7 @@ def _local_rollout_fn(policy: Policy | ParamPolicy, env, max_steps: int, keep_tr
                 args: Any = ()):
         xs = (jnp.arange(max_steps), jnp.swapaxes(step_keys, 0, 1))
         return _run_episodes(policy, env, reset_keys, init_keys, lambda x: x, xs, keep_traj,
-                              lambda t: None, args)
+                             lambda t: None, args, stop_when_done=stop_when_done)
 
     return rollout
 
@@ -560,7 +566,8 @@ class RolloutProgram(NamedTuple):
 def rollout_program(policy: Policy | ParamPolicy, env, num_episodes: int, *,
                     max_steps: int | None = None,
                     backend: str = "auto", return_trajectories: bool = False,
-                    devices: Sequence[jax.Device] | str | None = None) -> RolloutProgram:
+                    devices: Sequence[jax.Device] | str | None = None,
+                    stop_when_done: bool = True) -> RolloutProgram:
     """The rollout of make_evaluate(...) with the same arguments (module docstring for the
     device rules), as a RolloutProgram."""
     devices = resolve_devices(devices)
@@ -568,7 +575,7 @@ def rollout_program(policy: Policy | ParamPolicy, env, num_episodes: int, *,
     if devices is None or len(devices) == 1:
         physics = _auto_backend(backend, env, num_episodes)
         fn = _rollout_fn(policy, _with_backend(env, physics), num_episodes, max_steps,
-                         return_trajectories)
+                         return_trajectories, stop_when_done=stop_when_done)
         device = None if devices is None else devices[0]
         place = (lambda x: x) if device is None else (lambda x: jax.device_put(x, device))
         prepare = lambda key, *policy_args: tuple(place(x) for x in (key,) + policy_args)
@@ -591,23 +598,26 @@ def rollout_program(policy: Policy | ParamPolicy, env, num_episodes: int, *,
 
     # check_vma off: MJX's internals are not all annotated for shard_map's varying-axis checks;
     # nothing here communicates across devices, so every output is per-device by construction.
-    local = jax.shard_map(_local_rollout_fn(policy, env, max_steps, return_trajectories),
+    local = jax.shard_map(_local_rollout_fn(policy, env, max_steps, return_trajectories,
+                                            stop_when_done),
                           mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
     return RolloutProgram(prepare, local, in_shardings, sharding, padded, mesh.size, physics)
 
 
 def _make_sharded_evaluate(policy: Policy, env, num_episodes: int, *, max_steps: int | None,
                            backend: str, return_trajectories: bool,
-                           devices: Sequence[jax.Device] | str) -> Callable[[jax.Array],
-                                                                           EvalResult]:
+                           devices: Sequence[jax.Device] | str, stop_when_done: bool = True
+                           ) -> Callable[[jax.Array], EvalResult]:
     """make_evaluate with `devices` given (module docstring)."""
     devices = resolve_devices(devices)
     if len(devices) == 1:
         return _on_device(make_evaluate(policy, env, num_episodes, max_steps=max_steps,
                                         backend=backend,
-                                        return_trajectories=return_trajectories), devices[0])
+                                        return_trajectories=return_trajectories,
+                                        stop_when_done=stop_when_done), devices[0])
     program = rollout_program(policy, env, num_episodes, max_steps=max_steps, backend=backend,
-                              return_trajectories=return_trajectories, devices=devices)
+                              return_trajectories=return_trajectories, devices=devices,
+                              stop_when_done=stop_when_done)
     rollout = program.jit()
     run_rollout = rollout  # the jitted function, or its ahead-of-time executable once compiled
     name = getattr(env, "name", "")
