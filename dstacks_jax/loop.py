@@ -189,7 +189,8 @@ def fit_seeds(stack: DecisionStack, cfg: TrainConfig, dataset: WindowedDataset, 
     every directory of the group at a common checkpoint step (seeds are saved one after another,
     so after an interruption between them the group resumes from the last step all of them
     hold; stopped between its seeds' first saves, it starts again from step 0). seeds: labels
-    of the seeds in messages (default 0..S-1). on_log(index, record) gets each seed's record. Returns the seed-stacked TrainState (leaves [S, ...]).
+    of the seeds in messages (default 0..S-1). on_log(index, record) gets each seed's record.
+    Returns the seed-stacked TrainState (leaves [S, ...]).
     """
     validate_train(cfg)
     workdirs = list(workdirs)

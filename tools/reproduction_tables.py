@@ -128,8 +128,9 @@ def _same_data(x: dict, y: dict) -> str | None:
     """Whether cells `x` and `y` trained on the same file: "file" (the same recorded file),
     "device" (a file unrecorded, both cells trained on one and the same device: counted, and
     the claim's text names the dataset) or None (different or mixed files or devices)."""
-    if _one_file(x) is not None and _one_file(y) is not None:
-        return "file" if _one_file(x) == _one_file(y) else None
+    file_x, file_y = _one_file(x), _one_file(y)
+    if file_x is not None and file_y is not None:
+        return "file" if file_x == file_y else None
     if len(x.get("devices", [])) == 1 and x["devices"] == y.get("devices"):
         return "device"
     return None
@@ -144,9 +145,10 @@ def average_at_least(a: str, b: str, names: dict, same_data: bool = False
     def check(cells):
         pairs, left_out, by_device = _pairs(cells, a, b), [], []
         if same_data:
-            left_out = [d for d, x, y in pairs if _same_data(x, y) is None]
-            by_device = [d for d, x, y in pairs if _same_data(x, y) == "device"]
-            pairs = [p for p in pairs if p[0] not in left_out]
+            kinds = {d: _same_data(x, y) for d, x, y in pairs}
+            left_out = [d for d, kind in kinds.items() if kind is None]
+            by_device = [d for d, kind in kinds.items() if kind == "device"]
+            pairs = [p for p in pairs if kinds[p[0]] is not None]
         skipped = (f"; left out, trained on different files or devices: {', '.join(left_out)}"
                    if left_out else "")
         if by_device:
@@ -154,7 +156,7 @@ def average_at_least(a: str, b: str, names: dict, same_data: bool = False
                         f"{', '.join(by_device)}")
         if not pairs:
             return "not run", (f"no dataset has both {names[a]} and {names[b]}"
-                               + (" on the same file" if same_data else "") + skipped)
+                               + (" on the same data" if same_data else "") + skipped)
         mean_a = sum(x["score_mean"] for _, x, _ in pairs) / len(pairs)
         mean_b = sum(y["score_mean"] for _, _, y in pairs) / len(pairs)
         status = "held" if mean_a >= mean_b else "did not hold"
@@ -383,7 +385,8 @@ LOCOMOTION_COLUMNS += (
            "--workdir {root}/{dataset}/dd_release_target/seed_$s; done"),
     *(_LOCO_BASELINES[m] for m in ("diffuser", "dt", "iql", "cql", "bc")))
 _LOCO_NAMES = {c.key: c.label for c in LOCOMOTION_COLUMNS}
-# The stack's ablations, each against the stack on the datasets where both trained on one file.
+# The stack's ablations, each against the stack on the datasets where both trained on the same
+# data (`_same_data`).
 _ABLATION_CLAIMS = (
     Claim("reward modelling helps",
           average_at_least("stack", "stack_no_reward", _LOCO_NAMES, same_data=True)),

@@ -203,15 +203,13 @@ def _run_episodes(policy: ParamPolicy, env, reset_keys: jax.Array, init_keys: ja
 
     init = (states, pstate, jnp.zeros((m,), bool), jnp.zeros((m,), jnp.float32),
             jnp.zeros((m,), jnp.int32), jnp.zeros((m,), jnp.float32))
-    # The trajectory buffers, [T, M, ...]; their shapes from one traced step.
-    out_shapes = jax.eval_shape(step, init, jax.tree.map(lambda a: a[0], xs))[1]
     buffers = None
     if keep_traj:
-        obs_shape, action_shape, reward_shape, done_shape = out_shapes
-        buffers = (jnp.zeros((num_steps,) + obs_shape.shape, obs_shape.dtype),
-                   jnp.zeros((num_steps,) + action_shape.shape, action_shape.dtype),
-                   jnp.zeros((num_steps,) + reward_shape.shape, reward_shape.dtype),
-                   jnp.ones((num_steps,) + done_shape.shape, done_shape.dtype))
+        # The trajectory buffers, [T, M, ...], shaped by one abstract step (traced only then);
+        # dones start True, so the steps after an early stop read as ended.
+        shapes = jax.eval_shape(step, init, jax.tree.map(lambda a: a[0], xs))[1]
+        buffers = tuple(jnp.full((num_steps,) + s.shape, fill, s.dtype)
+                        for s, fill in zip(shapes, (0, 0, 0, True)))
 
     def running(loop):
         i, carry, _ = loop
