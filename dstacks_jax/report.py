@@ -16,7 +16,8 @@ Per group: each seed's score is its eval.json score_mean (the mean normalised sc
 episodes); the row's mean is the mean of those and its standard error their sample standard
 deviation (ddof 1) / sqrt(number of seeds), undefined (null, shown as "n/a") for one seed.
 Every row also names its seeds, episodes per seed, training budget (steps x batch size, model
-size), devices and library versions (from eval.json where recorded).
+size), devices and library versions (from eval.json where recorded), and its compute minutes:
+training and evaluation wall time summed over its seeds, a multi-seed program counted once.
 
     dstacks report RUN_DIR... --out DIR      # DIR/report.md, report.json, <table>.png
     python -m dstacks_jax.report RUN_DIR... --out DIR
@@ -97,7 +98,23 @@ def load_run(directory: str) -> dict:
             "left_fraction": evaluation.get("goal_reaching", {}).get("left_fraction"),
             "arrived_fraction": evaluation.get("goal_reaching", {}).get("arrived_fraction"),
             "data_file": training_data(directory),
+            **compute_minutes(directory, evaluation),
             **episode_lengths(config, evaluation)}
+
+
+def compute_minutes(directory: str, evaluation: dict) -> dict:
+    """A run's wall time in minutes, {"train_minutes", "eval_minutes"} (None where unrecorded),
+    each divided by the number of seeds that shared its program (eval.json's seeds_in_rollout:
+    `dstacks run --seeds` trains and evaluates them in one), so summing over a cell's seeds
+    counts each program once."""
+    sharing = int(evaluation.get("seeds_in_rollout") or 1)
+    try:
+        train_s = train_seconds(directory)[0]
+    except (FileNotFoundError, ValueError, KeyError, ZeroDivisionError):
+        train_s = None
+    eval_s = evaluation.get("wall_time_s")
+    return {"train_minutes": None if train_s is None else train_s / 60.0 / sharing,
+            "eval_minutes": None if eval_s is None else float(eval_s) / 60.0 / sharing}
 
 
 def training_data(directory: str) -> dict | None:
@@ -112,6 +129,51 @@ def training_data(directory: str) -> dict | None:
         if key not in record:
             raise ReportError(f"{path} has no {key!r}")
     return {"sha256": record["sha256"][:12], "episodes": int(record["episodes"])}
+
+
+TRAIN_TIME_FILE = "train_time.json"  # {"train_wall_time_s": float}, written by a wrapper script
+
+
+def train_seconds(workdir: str) -> tuple[float, str]:
+    """(seconds, where from) of a run's training wall time recorded in `workdir`.
+
+    Looks, in order, for a `train_wall_time_s` key in eval.json, then in train_time.json, then
+    for loop.fit's `elapsed_s` in metrics.jsonl (summed over resumed fit calls), and otherwise
+    rebuilds it from metrics.jsonl: each record's (step - previous step) /
+    steps_per_second is the wall time of that logging interval (the first one includes the
+    train step's compilation; data loading and state initialisation are not counted).
+    """
+    for name in ("eval.json", TRAIN_TIME_FILE):
+        path = os.path.join(workdir, name)
+        if os.path.exists(path):
+            with open(path) as f:
+                value = json.load(f).get("train_wall_time_s")
+            if value is not None:
+                return float(value), name
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{workdir} has no recorded train time (eval.json / "
+                                f"{TRAIN_TIME_FILE} key train_wall_time_s) and no metrics.jsonl")
+    total, last_step, record = 0.0, 0, None
+    elapsed_total, elapsed_last, has_elapsed = 0.0, 0.0, True
+    with open(path) as f:
+        for line in f:
+            if not line.strip():
+                continue
+            record = json.loads(line)
+            total += (record["step"] - last_step) / record["steps_per_second"]
+            last_step = record["step"]
+            if "elapsed_s" not in record:
+                has_elapsed = False
+                continue
+            if record["elapsed_s"] < elapsed_last:  # a resumed fit call restarts its clock
+                elapsed_total += elapsed_last
+            elapsed_last = record["elapsed_s"]
+    if record is None or last_step == 0:
+        raise ValueError(f"{path} has no training records")
+    if has_elapsed:  # loop.fit's own clock (per fit call), summed over resumed calls
+        return elapsed_total + elapsed_last, "metrics.jsonl (elapsed_s)"
+    return total, "metrics.jsonl (sum of logging intervals)"
 
 
 LOCOMOTION_EPISODE_LENGTH = 1000  # D4RL's hopper / walker2d / halfcheetah time limit
@@ -248,6 +310,8 @@ def group_runs(runs: Iterable[dict]) -> list[dict]:
             "full_length_fraction": _mean_or_none([r.get("full_length_fraction")
                                                    for r in members]),
             "return_per_step": _mean_or_none([r.get("return_per_step") for r in members]),
+            "train_minutes": _sum_or_none([r.get("train_minutes") for r in members]),
+            "eval_minutes": _sum_or_none([r.get("eval_minutes") for r in members]),
             "data_files": _distinct([r["data_file"] for r in members if r["data_file"]]),
             "data_unrecorded": sum(r["data_file"] is None for r in members),
             "dirs": [r["dir"] for r in members]})
@@ -310,6 +374,11 @@ def _mean_or_none(values: Sequence[float | None]) -> float | None:
     """The mean of the values that are set (Maze2D goal statistics); None if none is."""
     present = [v for v in values if v is not None]
     return float(np.mean(present)) if present else None
+
+
+def _sum_or_none(values: Sequence[float | None]) -> float | None:
+    """The sum over a cell's seeds (its compute minutes); None unless every seed recorded one."""
+    return None if not values or any(v is None for v in values) else float(sum(values))
 
 
 def _tables(rows: Sequence[dict]) -> list[str]:

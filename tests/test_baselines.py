@@ -9,7 +9,7 @@ import pytest
 
 from dstacks_jax.baselines import (BCConfig, bc_policy, make_bc_data, random_policy, train_bc)
 from dstacks_jax.baselines.bc import _sample
-from dstacks_jax.baselines.compare import stack_train_seconds
+from dstacks_jax.report import train_seconds
 from dstacks_jax.data.episodes import Episodes
 from dstacks_jax.data.normalizers import fit_data_normalizers
 
@@ -123,17 +123,17 @@ def test_baseline_policies_run_in_batched_maze_evaluation(key):
         assert actions.shape == (3, 5, 2) and np.all(np.abs(actions) <= 1.0 + 1e-6)
 
 
-def test_stack_train_seconds_sources(tmp_path):
+def test_train_seconds_sources(tmp_path):
     records = [{"step": 100, "steps_per_second": 2.0}, {"step": 300, "steps_per_second": 10.0}]
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
-    seconds, source = stack_train_seconds(str(tmp_path))
+    seconds, source = train_seconds(str(tmp_path))
     assert seconds == pytest.approx(100 / 2.0 + 200 / 10.0) and source.startswith("metrics")
     resumed = [{"step": 100, "steps_per_second": 2.0, "elapsed_s": 40.0},
                {"step": 200, "steps_per_second": 2.0, "elapsed_s": 90.0},
                {"step": 300, "steps_per_second": 5.0, "elapsed_s": 30.0}]  # resumed run
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in resumed))
-    assert stack_train_seconds(str(tmp_path)) == (120.0, "metrics.jsonl (elapsed_s)")
+    assert train_seconds(str(tmp_path)) == (120.0, "metrics.jsonl (elapsed_s)")
     (tmp_path / "train_time.json").write_text(json.dumps({"train_wall_time_s": 12.5}))
-    assert stack_train_seconds(str(tmp_path)) == (12.5, "train_time.json")
+    assert train_seconds(str(tmp_path)) == (12.5, "train_time.json")
     with pytest.raises(FileNotFoundError, match="metrics.jsonl"):
-        stack_train_seconds(str(tmp_path / "missing"))
+        train_seconds(str(tmp_path / "missing"))

@@ -170,3 +170,25 @@ def test_locomotion_rows_say_how_many_episodes_lasted_and_the_return_per_step(tm
     assert hopper["full_length_fraction"] == pytest.approx((0.5 + 0.0) / 2)
     assert hopper["return_per_step"] == pytest.approx(((1.0 + 3.0) / 2 + (2.0 + 3.0) / 2) / 2)
     assert rows["maze2d"]["full_length_fraction"] is None
+
+
+def test_compute_minutes_count_a_multi_seed_program_once(tmp_path):
+    # Two seeds trained and evaluated in one program (each records the program's clock) and a
+    # third run alone; a fourth cell's seed has no metrics.jsonl, so its minutes are unknown.
+    metrics = lambda seconds: "".join(json.dumps(r) + "\n" for r in [
+        {"step": 100, "steps_per_second": 1.0, "elapsed_s": seconds / 2},
+        {"step": 200, "steps_per_second": 1.0, "elapsed_s": seconds}])
+    for seed in (0, 1):
+        d = _run(tmp_path / "shared", f"seed_{seed}", _config(seed), [10.0],
+                 wall_time_s=300.0, seeds_in_rollout=2)
+        (d / "metrics.jsonl").write_text(metrics(1200.0))
+    d = _run(tmp_path / "shared", "seed_2", _config(2), [10.0], wall_time_s=60.0)
+    (d / "metrics.jsonl").write_text(metrics(600.0))
+    _run(tmp_path / "unknown", "seed_0", _config(0, data="walker2d-medium"), [1.0],
+         wall_time_s=60.0)
+    rows = {r["dataset"]: r for r in report.write_report([str(tmp_path)], str(tmp_path / "o"),
+                                                          plots=False)["rows"]}
+    assert rows["hopper-medium"]["train_minutes"] == pytest.approx((1200 + 600) / 60)
+    assert rows["hopper-medium"]["eval_minutes"] == pytest.approx((300 + 60) / 60)
+    assert rows["walker2d-medium"]["train_minutes"] is None
+    assert rows["walker2d-medium"]["eval_minutes"] == pytest.approx(1.0)

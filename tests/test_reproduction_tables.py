@@ -188,6 +188,27 @@ def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp
             "bbbbbbbbbbbb (100 episodes); 1 seed(s) not recorded |") in text
 
 
+def test_each_cell_states_its_compute_minutes_and_devices(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "bc": ([60.0, 62.0, 64.0], 0.2)})
+    for key, seconds, wall, sharing in (("stack", 1800.0, 600.0, 3), ("bc", 30.0, 6.0, 1)):
+        for seed in range(3):
+            run = os.path.join(runs, "maze2d", "maze2d-umaze", key, f"seed_{seed}")
+            with open(os.path.join(run, "metrics.jsonl"), "w") as f:
+                f.write(json.dumps({"step": 1500, "steps_per_second": 1.0,
+                                    "elapsed_s": seconds}) + "\n")
+            with open(os.path.join(run, "eval.json")) as f:
+                evaluation = json.load(f)
+            evaluation.update(wall_time_s=wall, seeds_in_rollout=sharing,
+                              device="NVIDIA H100 80GB HBM3" if key == "stack" else "cpu")
+            with open(os.path.join(run, "eval.json"), "w") as f:
+                json.dump(evaluation, f)
+    table = rt.TABLES[0]
+    text, _ = rt.render(table, rt.table_cells(table, runs))
+    # the stack: one 3-seed program of 30 + 10 minutes; BC: three runs of 0.5 + 0.1 minutes
+    assert "| maze2d-umaze | 30 + 10 min (H100) | 1.5 + 0.3 min (CPU) |" in text
+
+
 def test_the_ordering_ablation_compares_the_papers_order_with_rewards_first():
     table = next(t for t in rt.TABLES if t.name == "locomotion-mdp")
     assert "ordering=rsa" in next(c for c in table.columns if c.key == "stack_rsa").command

@@ -27,6 +27,7 @@ import datetime
 import filecmp
 import json
 import os
+import re
 import shutil
 import sys
 from typing import Callable, Iterable, Sequence
@@ -902,6 +903,20 @@ def _episodes_entry(cell: dict) -> str | None:
     return f"{cell['full_length_fraction']:.0%} / {cell['return_per_step']:.2f}"
 
 
+def _short_device(name: str) -> str:
+    """"NVIDIA H100 80GB HBM3" -> "H100", "cpu" -> "CPU": the compute table's device names."""
+    match = re.search(r"\b([A-Z]\d{2,4})\b", name)
+    return match.group(1) if match else name.upper() if name == "cpu" else name
+
+
+def _minutes_entry(cell: dict) -> str | None:
+    if cell.get("train_minutes") is None or cell.get("eval_minutes") is None:
+        return None
+    minutes = lambda m: f"{m:.0f}" if m >= 10 else f"{m:.1f}"
+    return (f"{minutes(cell['train_minutes'])} + {minutes(cell['eval_minutes'])} min "
+            f"({', '.join(_short_device(d) for d in cell['devices']) or 'n/a'})")
+
+
 def _data_file(record: dict) -> str:
     return f"{record['sha256']} ({record['episodes']:,} episodes)"
 
@@ -977,6 +992,12 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
                 "about 1 a step: a hopper that stands still lasts 1,000 steps at about 1 (a "
                 "normalised score near 31) without moving forward.",
                 datasets, columns, cells, _episodes_entry)
+        lines += _cell_statistics(
+            "Compute: each cell's training + evaluation wall time, summed over its seeds (seeds "
+            "trained and evaluated in one program count once), and its devices. A column that "
+            "re-evaluates another's checkpoints (a target return, a planner setting) shows that "
+            "column's training minutes; a cell that shared its device with other jobs ran slower "
+            "than it would alone.", datasets, columns, cells, _minutes_entry)
         lines += _cell_statistics(
             "Training data: the dataset file of each cell (sha256 prefix and episodes, from each "
             "run's data.json; runs collected before runs recorded it show \"not recorded\").",

@@ -4,9 +4,9 @@
     python -m dstacks_jax.baselines.compare WORKDIR [--train-seconds S]
 
 Reads the stack's result from `workdir/eval.json` and its training wall time (see
-`stack_train_seconds`), trains BC on the training split of the same dataset with the stack's
-normalisers (from its checkpoint) for that wall time, evaluates BC and a uniform random policy
-with the same evaluation seed and episode count, and writes `baselines.json` and
+`dstacks_jax.report.train_seconds`), trains BC on the training split of the same dataset with
+the stack's normalisers (from its checkpoint) for that wall time, evaluates BC and a uniform
+random policy with the same evaluation seed and episode count, and writes `baselines.json` and
 `baselines.png` (bar chart: stack / BC / random) into `workdir`.
 """
 
@@ -24,54 +24,10 @@ import numpy as np
 
 from dstacks_jax.baselines.bc import BCConfig, bc_policy, make_bc_data, random_policy, train_bc
 from dstacks_jax.configs import ConfigError
+from dstacks_jax.report import train_seconds as recorded_train_seconds
 
 BASELINES_FILE = "baselines.json"
 BASELINES_PLOT = "baselines.png"
-TRAIN_TIME_FILE = "train_time.json"  # {"train_wall_time_s": float}, written by a wrapper script
-
-
-def stack_train_seconds(workdir: str) -> tuple[float, str]:
-    """(seconds, where from) of the stack's training wall time recorded in `workdir`.
-
-    Looks, in order, for a `train_wall_time_s` key in eval.json, then in train_time.json, then
-    for loop.fit's `elapsed_s` in metrics.jsonl (summed over resumed fit calls), and otherwise
-    rebuilds it from metrics.jsonl: each record's (step - previous step) /
-    steps_per_second is the wall time of that logging interval (the first one includes the
-    train step's compilation; data loading and state initialisation are not counted).
-    """
-    for name in ("eval.json", TRAIN_TIME_FILE):
-        path = os.path.join(workdir, name)
-        if os.path.exists(path):
-            with open(path) as f:
-                value = json.load(f).get("train_wall_time_s")
-            if value is not None:
-                return float(value), name
-    path = os.path.join(workdir, "metrics.jsonl")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{workdir} has no recorded train time (eval.json / "
-                                f"{TRAIN_TIME_FILE} key train_wall_time_s) and no metrics.jsonl")
-    total, last_step, record = 0.0, 0, None
-    elapsed_total, elapsed_last, has_elapsed = 0.0, 0.0, True
-    with open(path) as f:
-        for line in f:
-            if not line.strip():
-                continue
-            record = json.loads(line)
-            total += (record["step"] - last_step) / record["steps_per_second"]
-            last_step = record["step"]
-            if "elapsed_s" not in record:
-                has_elapsed = False
-                continue
-            if record["elapsed_s"] < elapsed_last:  # a resumed fit call restarts its clock
-                elapsed_total += elapsed_last
-            elapsed_last = record["elapsed_s"]
-    if record is None or last_step == 0:
-        raise ValueError(f"{path} has no training records")
-    if has_elapsed:  # loop.fit's own clock (per fit call), summed over resumed calls
-        return elapsed_total + elapsed_last, "metrics.jsonl (elapsed_s)"
-    return total, "metrics.jsonl (sum of logging intervals)"
-
-
 def _summary(result, extra: dict | None = None) -> dict:
     return {"score_mean": result.score_mean, "score_stderr": result.score_stderr,
             "scores": [float(s) for s in result.scores],
@@ -100,7 +56,7 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
     also written to `workdir/baselines.json` (and `baselines.png`).
 
     config: the experiment ConfigDict (or mapping) the run used.
-    train_seconds: BC's wall-clock budget; default the stack's (`stack_train_seconds`).
+    train_seconds: BC's wall-clock budget; default the stack's (`dstacks_jax.report.train_seconds`).
     goal_source: BC's goal ("dataset" | "hindsight" | "none"); default the dataset's goals when
       it has them and the stack is goal-conditioned, else "hindsight" / "none".
     """
@@ -122,7 +78,7 @@ def compare_baselines(config: Any, workdir: str, *, train_seconds: float | None 
     with open(eval_path) as f:
         stack_report = json.load(f)
     if train_seconds is None:
-        train_seconds, time_source = stack_train_seconds(workdir)
+        train_seconds, time_source = recorded_train_seconds(workdir)
     else:
         time_source = "argument"
 
