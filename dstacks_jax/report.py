@@ -118,9 +118,11 @@ def compute_minutes(directory: str, evaluation: dict) -> dict:
 
 
 def training_data(directory: str) -> dict | None:
-    """The dataset file a run trained on, {"sha256": its first 12 hex digits, "episodes": N},
-    from its data.json; None for a run without one. Two files of one dataset name can differ (a
-    locomotion dataset regenerated on another CPU), so a table says which file each cell used."""
+    """The dataset file a run trained on, {"sha256": its first 12 hex digits, "episodes": N,
+    "arrays_sha256": the first 12 of its arrays' hash, None in records from before runs hashed
+    them}, from its data.json; None for a run without one. Two files of one dataset name can
+    differ (a locomotion dataset regenerated on another CPU), so a table says which file each
+    cell used."""
     path = os.path.join(directory, DATA_FILE)
     if not os.path.exists(path):
         return None
@@ -128,7 +130,9 @@ def training_data(directory: str) -> dict | None:
     for key in ("sha256", "episodes"):
         if key not in record:
             raise ReportError(f"{path} has no {key!r}")
-    return {"sha256": record["sha256"][:12], "episodes": int(record["episodes"])}
+    arrays = record.get("arrays_sha256")
+    return {"sha256": record["sha256"][:12], "episodes": int(record["episodes"]),
+            "arrays_sha256": arrays[:12] if arrays else None}
 
 
 TRAIN_TIME_FILE = "train_time.json"  # {"train_wall_time_s": float}, written by a wrapper script

@@ -62,3 +62,24 @@ def test_a_baseline_run_records_its_data_and_refuses_a_swapped_file(tmp_path):
         assert json.load(f)["source"] == "a.hdf5"
     with pytest.raises(ConfigError, match="trained on other data"):
         prepare_baseline(_config("bc", "maze2d-umaze", _file(tmp_path, "b.hdf5", 1)), workdir)
+
+
+def test_the_same_arrays_in_a_rewritten_file_are_the_same_data(tmp_path):
+    episodes = synthetic_episodes(num_episodes=4, length=10, obs_dim=4, act_dim=2, seed=0)
+    write_d4rl_hdf5(tmp_path / "a.hdf5", episodes, metadata={"generator_note": "first"})
+    write_d4rl_hdf5(tmp_path / "b.hdf5", episodes, metadata={"generator_note": "second"})
+    first, second = (data_record(load_episodes(str(tmp_path / n))) for n in ("a.hdf5", "b.hdf5"))
+    assert first["sha256"] != second["sha256"]  # the files' bytes differ by their metadata
+    assert first["arrays_sha256"] == second["arrays_sha256"]
+    other = data_record(load_episodes(_file(tmp_path, "c.hdf5", 1)))
+    assert other["arrays_sha256"] != first["arrays_sha256"]
+    workdir = str(tmp_path / "run")
+    write_data_record(workdir, first)
+    write_data_record(workdir, second)  # resuming on the rewritten file is allowed
+    with pytest.raises(ConfigError, match="trained on other data"):
+        write_data_record(workdir, other)
+    # A record from before arrays were hashed is matched by the file's bytes only.
+    legacy = {k: v for k, v in first.items() if k != "arrays_sha256"}
+    write_data_record(str(tmp_path / "old"), legacy)
+    with pytest.raises(ConfigError, match="trained on other data"):
+        write_data_record(str(tmp_path / "old"), second)

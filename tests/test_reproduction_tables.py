@@ -124,8 +124,10 @@ def test_leaving_the_goal_fails_the_detour_claim_without_a_comparison_cell(tmp_p
     assert _claims(record)["progressive conditioning removes the Maze2D detour"] == "did not hold"
 
 
-def _cell(score: float, sha256: str | None = "a" * 64, device: str = "cpu") -> dict:
-    files = [] if sha256 is None else [{"sha256": sha256, "episodes": 100}]
+def _cell(score: float, sha256: str | None = "a" * 64, device: str = "cpu",
+          arrays: str | None = None) -> dict:
+    files = [] if sha256 is None else [{"sha256": sha256, "episodes": 100,
+                                        "arrays_sha256": arrays}]
     return {"score_mean": score, "score_stderr": 1.0, "num_seeds": 3, "data_files": files,
             "data_unrecorded": 0 if files else 3, "devices": [device]}
 
@@ -247,6 +249,30 @@ def test_the_ablation_claims_compare_only_cells_trained_on_the_same_data(table_n
     assert claim.check(cells)[0] == "held"
     del cells[("hopper-medium", "stack_no_reward")]
     assert claim.check(cells)[0] == "not run"
+
+
+def test_files_holding_the_same_arrays_count_as_the_same_data(tmp_path):
+    table = next(t for t in rt.TABLES if t.name == "locomotion-mdp")
+    claim = next(c for c in table.claims if c.text == "reward modelling helps")
+    # two files of other bytes but the same arrays (metadata rewritten): compared
+    cells = {("hopper-medium", "stack"): _cell(20.0, arrays="c" * 12),
+             ("hopper-medium", "stack_no_reward"): _cell(10.0, sha256="b" * 64,
+                                                         arrays="c" * 12)}
+    assert claim.check(cells)[0] == "held"
+    # other arrays, or a record without the arrays' hash and another file: left out
+    for arrays in ("d" * 12, None):
+        cells[("hopper-medium", "stack_no_reward")] = _cell(10.0, sha256="b" * 64, arrays=arrays)
+        assert claim.check(cells)[0] == "not run"
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "bc": ([60.0, 62.0, 64.0], 0.2)})
+    for key, sha in (("stack", "a"), ("bc", "b")):
+        for seed in range(3):
+            path = os.path.join(runs, "maze2d", "maze2d-umaze", key, f"seed_{seed}", "data.json")
+            with open(path, "w") as f:
+                json.dump({"sha256": sha * 64, "episodes": 100, "arrays_sha256": "e" * 64}, f)
+    maze = rt.TABLES[0]
+    text, _ = rt.render(maze, rt.table_cells(maze, runs))
+    assert "hold the same arrays (arrays sha256 eeeeeeeeeeee): only their metadata" in text
 
 
 def test_goal_schedule_variants_evaluate_copies_of_the_stack_cell():

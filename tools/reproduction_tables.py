@@ -116,22 +116,26 @@ def beats_everywhere(a: str, b: str, names: dict) -> Callable[[dict], tuple[str,
     return check
 
 
-def _one_file(cell: dict) -> str | None:
-    """The sha256 of the one file every seed of `cell` trained on, or None (unrecorded or
-    mixed)."""
+def _one_file(cell: dict) -> dict | None:
+    """The data record of the one dataset every seed of `cell` trained on, or None (unrecorded
+    or mixed)."""
     files = cell.get("data_files") or []
-    if len(files) != 1 or cell.get("data_unrecorded"):
+    if len({f.get("arrays_sha256") or f["sha256"] for f in files}) != 1 \
+            or cell.get("data_unrecorded"):
         return None
-    return files[0]["sha256"]
+    return files[0]
 
 
 def _same_data(x: dict, y: dict) -> str | None:
-    """Whether cells `x` and `y` trained on the same file: "file" (the same recorded file),
-    "device" (a file unrecorded, both cells trained on one and the same device: counted, and
-    the claim's text names the dataset) or None (different or mixed files or devices)."""
+    """Whether cells `x` and `y` trained on the same data: "file" (the same recorded arrays,
+    or where a record predates the arrays' hash, the same file), "device" (a file unrecorded,
+    both cells trained on one and the same device: counted, and the claim's text names the
+    dataset) or None (different or mixed files or devices)."""
     file_x, file_y = _one_file(x), _one_file(y)
     if file_x is not None and file_y is not None:
-        return "file" if file_x == file_y else None
+        if file_x.get("arrays_sha256") and file_y.get("arrays_sha256"):
+            return "file" if file_x["arrays_sha256"] == file_y["arrays_sha256"] else None
+        return "file" if file_x["sha256"] == file_y["sha256"] else None
     if len(x.get("devices", [])) == 1 and x["devices"] == y.get("devices"):
         return "device"
     return None
@@ -407,7 +411,9 @@ _DATASET_NOTE = (
     "summary of its own differs from the summarised one of its machine only in the policy folder "
     "it recorded (an absolute path in files written before that was made relative): the CPU "
     "machine's regenerated walker2d-medium and halfcheetah-medium agree with their summaries in "
-    "every statistic, the GPU machine's unsummarised files in their episode counts.")
+    "every statistic, the GPU machine's unsummarised files in their episode counts. Runs made "
+    "since runs hash their arrays (data.json's arrays_sha256) count files that differ only in "
+    "metadata as the same data.")
 
 # The architecture grid (the paper's Table 5): hopper-medium POMDP, every observation x reward x
 # action module kind (experiments/arch_grid.py); a column per combination.
@@ -932,15 +938,22 @@ def _data_entry(cell: dict) -> str:
 def _mixed_data_lines(datasets: Sequence[str], columns: Sequence[Column], cells: dict
                       ) -> list[str]:
     """Per dataset whose cells trained on more than one recorded file: a warning when the files
-    hold different numbers of episodes (different data), a note when only their bytes differ."""
+    hold different numbers of episodes (different data), a note when only their bytes differ,
+    and a note that the data are the same when every file's arrays hash alike."""
     lines = []
     for d in datasets:
-        files = {(f["sha256"], f["episodes"]) for c in columns if (d, c.key) in cells
-                 for f in cells[(d, c.key)]["data_files"]}
+        records = [f for c in columns if (d, c.key) in cells
+                   for f in cells[(d, c.key)]["data_files"]]
+        files = {(f["sha256"], f["episodes"]) for f in records}
         if len(files) < 2:
             continue
         names = "; ".join(_data_file({"sha256": s, "episodes": e}) for s, e in sorted(files))
-        if len({e for _, e in files}) > 1:
+        arrays = {f.get("arrays_sha256") for f in records}
+        if None not in arrays and len(arrays) == 1:
+            lines.append(f"- {d}: its cells trained on {len(files)} files ({names}) that hold "
+                         f"the same arrays (arrays sha256 {arrays.pop()}): only their metadata "
+                         f"differs.")
+        elif len({e for _, e in files}) > 1:
             lines.append(f"- **{d}: its cells trained on different data** ({names}): its "
                          f"columns compare policies trained on files of different episodes.")
         else:

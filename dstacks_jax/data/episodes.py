@@ -9,6 +9,7 @@ sum of the lengths (episodes are packed, in order, with no gaps).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -240,6 +241,28 @@ def _validated_arrays(observations: Any, actions: Any, rewards: Any, terminals: 
         if arrays[name] is not None:
             _check_finite(arrays[name], source, name)
     return arrays
+
+
+_HASHED_FIELDS = ("observations", "actions", "rewards", "terminals", "timeouts", "goals",
+                  "episode_starts", "episode_lengths")
+
+
+def arrays_sha256(episodes: Episodes) -> str:
+    """The sha256 of a dataset's arrays as loaded (each field's name, dtype, shape and bytes).
+
+    A file's own sha256 also covers its metadata (library versions, the generator's settings),
+    so two files of the same arrays can differ in bytes; this hash tells them apart only by
+    their data."""
+    digest = hashlib.sha256()
+    for name in _HASHED_FIELDS:
+        value = getattr(episodes, name)
+        if value is None:
+            digest.update(f"{name}:none;".encode())
+            continue
+        value = np.ascontiguousarray(value)
+        digest.update(f"{name}:{value.dtype.str}:{value.shape};".encode())
+        digest.update(memoryview(value.reshape(-1).view(np.uint8)))
+    return digest.hexdigest()
 
 
 def concatenate_episodes(episodes_list: Sequence[Episodes]) -> Episodes:

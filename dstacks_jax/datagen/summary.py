@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from dstacks_jax.data.episodes import arrays_sha256
 from dstacks_jax.data.hdf5 import load_episodes
 from dstacks_jax.datagen.policy_files import file_sha256
 from dstacks_jax.envs.scores import normalized_score
@@ -53,6 +54,7 @@ def summarize_dataset(path: str, env_name: str | None = None) -> dict[str, Any]:
             pass
     # A Minari dataset is a folder: no single file to hash.
     summary["sha256"] = file_sha256(path) if os.path.isfile(path) else None
+    summary["arrays_sha256"] = arrays_sha256(episodes)  # the data alone, without the metadata
     for key in ("dataset", "kind", "generator", "generator_config", "behaviour_policy",
                 "library_versions", "seed", "physics"):
         if key in meta:

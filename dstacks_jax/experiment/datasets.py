@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from dstacks_jax.configs import ConfigError, DataConfig, ExperimentConfig, StackConfig
-from dstacks_jax.data.episodes import Episodes, split_by_episode
+from dstacks_jax.data.episodes import Episodes, arrays_sha256, split_by_episode
 from dstacks_jax.data.hdf5 import load_episodes
 from dstacks_jax.data.normalizers import fit_data_normalizers
 from dstacks_jax.data.windows import WindowedDataset, make_windowed_dataset
@@ -41,12 +41,14 @@ DATA_RECORD_FILE = "data.json"
 
 
 def data_record(episodes: Episodes) -> dict:
-    """What identifies the dataset a run trained on: its file (name, sha256, bytes) and size.
+    """What identifies the dataset a run trained on: its file (name, sha256, bytes), its size
+    and the sha256 of its arrays (`arrays_sha256`).
 
     Two generations of a locomotion dataset on different machines can differ (docs/datasets.md),
     so a run records the bytes it read, not only the dataset's name."""
     record = {"source": os.path.basename(os.path.normpath(episodes.source)),
-              "steps": int(episodes.num_steps), "episodes": int(episodes.num_episodes)}
+              "steps": int(episodes.num_steps), "episodes": int(episodes.num_episodes),
+              "arrays_sha256": arrays_sha256(episodes)}
     if os.path.isfile(episodes.source):
         from dstacks_jax.datagen.policy_files import file_sha256
 
@@ -64,7 +66,10 @@ def write_data_record(workdir: str, record: dict) -> None:
     if os.path.exists(path):
         with open(path) as f:
             previous = json.load(f)
-        keys = ("sha256", "steps", "episodes")
+        # The same arrays in a rewritten file (other metadata) are the same data; a record from
+        # before arrays were hashed can only be matched by the file's bytes.
+        both_hashed = previous.get("arrays_sha256") and record.get("arrays_sha256")
+        keys = ("arrays_sha256" if both_hashed else "sha256", "steps", "episodes")
         if {k: previous.get(k) for k in keys} != {k: record.get(k) for k in keys}:
             raise ConfigError(
                 f"{workdir} was trained on other data ({previous}); this run loaded {record}. "
