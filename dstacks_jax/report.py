@@ -110,8 +110,10 @@ def compute_minutes(directory: str, evaluation: dict) -> dict:
     sharing = int(evaluation.get("seeds_in_rollout") or 1)
     try:
         train_s = train_seconds(directory)[0]
-    except (FileNotFoundError, ValueError, KeyError, ZeroDivisionError):
+    except FileNotFoundError:  # nothing records its training time
         train_s = None
+    except (ValueError, KeyError, ZeroDivisionError) as e:  # a record that cannot be read
+        raise ReportError(f"{directory}: cannot read its training time: {e!r}") from e
     eval_s = evaluation.get("wall_time_s")
     return {"train_minutes": None if train_s is None else train_s / 60.0 / sharing,
             "eval_minutes": None if eval_s is None else float(eval_s) / 60.0 / sharing}

@@ -192,3 +192,10 @@ def test_compute_minutes_count_a_multi_seed_program_once(tmp_path):
     assert rows["hopper-medium"]["eval_minutes"] == pytest.approx((300 + 60) / 60)
     assert rows["walker2d-medium"]["train_minutes"] is None
     assert rows["walker2d-medium"]["eval_minutes"] == pytest.approx(1.0)
+
+
+def test_an_unreadable_training_time_is_named(tmp_path):
+    d = _run(tmp_path, "seed_0", _config(0), [10.0], wall_time_s=60.0)
+    (d / "metrics.jsonl").write_text(json.dumps({"step": 100}) + "\n")  # no steps_per_second
+    with pytest.raises(report.ReportError, match="seed_0: cannot read its training time"):
+        report.load_run(str(d))

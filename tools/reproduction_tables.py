@@ -912,7 +912,7 @@ def _episodes_entry(cell: dict) -> str | None:
 def _short_device(name: str) -> str:
     """"NVIDIA H100 80GB HBM3" -> "H100", "cpu" -> "CPU": the compute table's device names."""
     match = re.search(r"\b([A-Z]\d{2,4})\b", name)
-    return match.group(1) if match else name.upper() if name == "cpu" else name
+    return match.group(1) if match else "CPU" if name == "cpu" else name
 
 
 def _minutes_entry(cell: dict) -> str | None:
