@@ -1,22 +1,16 @@
 """The docs quote only scores that the committed results hold (tools/check_doc_numbers.py)."""
 
-import importlib.util
 import json
 import os
+import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tools"))
 
-
-def _checker():
-    spec = importlib.util.spec_from_file_location(
-        "check_doc_numbers", os.path.join(ROOT, "tools", "check_doc_numbers.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+import check_doc_numbers as checker  # noqa: E402
 
 
 def test_every_quoted_score_of_the_docs_is_a_committed_result():
-    checker = _checker()
     docs = checker.doc_files()
     assert os.path.join(ROOT, "docs", "reproduction.md") in docs
     assert os.path.join(ROOT, "README.md") in docs
@@ -25,7 +19,6 @@ def test_every_quoted_score_of_the_docs_is_a_committed_result():
 
 
 def test_a_stale_quote_is_reported_with_its_line(tmp_path):
-    checker = _checker()
     results = tmp_path / "results"
     (results / "runs").mkdir(parents=True)
     (results / "runs" / "table.json").write_text(json.dumps({
@@ -42,7 +35,6 @@ def test_a_stale_quote_is_reported_with_its_line(tmp_path):
 
 
 def test_the_pattern_takes_whole_numbers_only():
-    checker = _checker()
     found = [pair for pair, _ in checker.pairs_in_text(
         "v1.5 +- 0.25 is no pair; 3.25 +- 1.0 neither; 1.5 +- 0.2 is")]
     assert found == [("1.5", "0.2")]
