@@ -260,6 +260,7 @@ REPRODUCTION_FILES = ("results/reproduction/maze2d.json",
                       "results/reproduction/maze2d-gpu.json",
                       "results/reproduction/maze2d-multigoal.json",
                       "results/reproduction/locomotion-mdp.json",
+                      "results/reproduction/locomotion-mdp-gpu.json",
                       "results/reproduction/locomotion-pomdp.json",
                       "results/reproduction/arch-grid.json")
 
