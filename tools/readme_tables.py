@@ -256,18 +256,27 @@ def gpu_train(root: str) -> str:
 # ---------------------------------------------------------------------------------------------
 # The paper's claims in the reproduction tables
 
-REPRODUCTION_FILES = ("results/reproduction/maze2d.json",
-                      "results/reproduction/maze2d-gpu.json",
-                      "results/reproduction/maze2d-multigoal.json",
-                      "results/reproduction/locomotion-mdp.json",
-                      "results/reproduction/locomotion-mdp-gpu.json",
-                      "results/reproduction/locomotion-pomdp.json",
-                      "results/reproduction/arch-grid.json")
+def _reproduction_files(root: str) -> list[str]:
+    """The JSON of every table tools/reproduction_tables.py defines, each followed by its
+    budget=gpu twin. A budget=cpu table must exist; a twin is written once one of its cells has
+    run, so a missing one is left out."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import reproduction_tables  # its table list is the one source of which tables exist
+
+    cpu = reproduction_tables.CPU_TABLES
+    paths = []
+    for table, twin in zip(cpu, reproduction_tables.TABLES[len(cpu):]):
+        paths.append(f"results/reproduction/{table.name}.json")
+        twin_path = f"results/reproduction/{twin.name}.json"
+        if os.path.exists(os.path.join(root, twin_path)):
+            paths.append(twin_path)
+    return paths
 
 
 def reproduction_claims(root: str) -> str:
+    files = _reproduction_files(root)
     body = []
-    for path in REPRODUCTION_FILES:
+    for path in files:
         data = _load(root, path)
         try:
             claims = [(c["claim"], c["status"], c["evidence"]) for c in data["claims"]]
@@ -278,7 +287,7 @@ def reproduction_claims(root: str) -> str:
                   evidence.replace("|", "/")] for claim, status, evidence in claims]
     header = ["table", "the paper's claim", "at the table's budget", "numbers"]
     return (_table(header, body) + "\nEach claim as `tools/reproduction_tables.py` marks it "
-            "from the committed runs; " + ", ".join(f"`{p}`" for p in REPRODUCTION_FILES)
+            "from the committed runs; " + ", ".join(f"`{p}`" for p in files)
             + ".\n")
 
 
