@@ -263,11 +263,10 @@ def _reproduction_files(root: str) -> list[str]:
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import reproduction_tables  # its table list is the one source of which tables exist
 
-    cpu = reproduction_tables.CPU_TABLES
     paths = []
-    for table, twin in zip(cpu, reproduction_tables.TABLES[len(cpu):]):
+    for table in reproduction_tables.CPU_TABLES:
         paths.append(f"results/reproduction/{table.name}.json")
-        twin_path = f"results/reproduction/{twin.name}.json"
+        twin_path = f"results/reproduction/{reproduction_tables.at_gpu_budget(table).name}.json"
         if os.path.exists(os.path.join(root, twin_path)):
             paths.append(twin_path)
     return paths
