@@ -11,7 +11,8 @@ dataset or checkpoint, a run that cannot resume); 3 training stopped because a m
 gradient or parameters became NaN or infinite (the checkpoints written before are kept).
 
 --seeds 0,1,2 (run / train / evaluate): the seeds train in ONE program and evaluate in ONE
-rollout, each in WORKDIR/seed_<s>/ (dstacks_jax/experiment/seeds.py).
+rollout, each in WORKDIR/seed_<s>/ (the stack: dstacks_jax/experiment/seeds.py; a baseline:
+dstacks_jax/baselines/seeds.py).
 """
 
 from __future__ import annotations
@@ -287,29 +288,31 @@ def _is_baseline(options: Options) -> bool:
     """A baseline experiment file (experiments/baselines.py) names a `method`."""
     from dstacks_jax.baselines.runner import is_baseline_config
 
-    baseline = is_baseline_config(options.config)
-    if baseline and options.seeds is not None:
-        raise ConfigError("--seeds trains Decision Stacks in one program; run a baseline's "
-                          "seeds separately (--config.seed=S)")
-    return baseline
+    return is_baseline_config(options.config)
 
 
 def _baseline(options: Options, *, train: bool, evaluate: bool) -> None:
-    """Trains (resuming) and / or evaluates one baseline method run in the work dir."""
+    """Trains (resuming) and / or evaluates one baseline method run in the work dir, or with
+    --seeds a seed group in one program (dstacks_jax/baselines/seeds.py)."""
     from dstacks_jax.baselines.runner import evaluate_baseline_workdir, run_baseline
 
     workdir = options.workdir
+    if train and options.overwrite and os.path.isdir(workdir):
+        shutil.rmtree(workdir)
+
+    def on_log(record: dict, seed: int | None = None) -> None:
+        losses = " ".join(f"{'/'.join(k.split('/')[1:])}={v:.4f}" for k, v in record.items()
+                          if k.startswith("train/") and k.endswith("/loss"))
+        prefix = "" if seed is None else f"seed {seed} "
+        print(f"{prefix}step {record['step']}: {losses} "
+              f"({record['steps_per_second']:.1f} steps/s)", flush=True)
+
+    if options.seeds is not None:
+        _baseline_seeds(options, train, evaluate,
+                        None if options.progress else (lambda seed, r: on_log(r, seed)))
+        return
     report = None
     if train:
-        if options.overwrite and os.path.isdir(workdir):
-            shutil.rmtree(workdir)
-
-        def on_log(record: dict) -> None:
-            losses = " ".join(f"{'/'.join(k.split('/')[1:])}={v:.4f}" for k, v in record.items()
-                              if k.startswith("train/") and k.endswith("/loss"))
-            print(f"step {record['step']}: {losses} ({record['steps_per_second']:.1f} steps/s)",
-                  flush=True)
-
         out = run_baseline(options.config, workdir, evaluate=evaluate,
                            on_log=None if options.progress else on_log,
                            show_progress=options.progress)
@@ -319,10 +322,29 @@ def _baseline(options: Options, *, train: bool, evaluate: bool) -> None:
     elif evaluate:
         report = evaluate_baseline_workdir(options.config, workdir)
     if report is not None:
-        print(f"{report['method']} on {report['dataset'] or report['env']}: normalised score "
-              f"{report['score_mean']:.1f} +- {report['score_stderr']:.1f} over "
-              f"{report['num_episodes']} episodes ({report['wall_time_s']:.0f} s, "
-              f"{report['backend']} physics); {os.path.join(workdir, 'eval.json')}")
+        _print_baseline_report(report, workdir)
+
+
+def _print_baseline_report(report: dict, workdir: str) -> None:
+    print(f"{report['method']} on {report['dataset'] or report['env']}: normalised score "
+          f"{report['score_mean']:.1f} +- {report['score_stderr']:.1f} over "
+          f"{report['num_episodes']} episodes ({report['wall_time_s']:.0f} s, "
+          f"{report['backend']} physics); {os.path.join(workdir, 'eval.json')}")
+
+
+def _baseline_seeds(options: Options, train: bool, evaluate: bool,
+                    on_log: Callable[[int, dict], None] | None) -> None:
+    """A baseline's seed group: trained in one vmapped program, evaluated in one rollout."""
+    from dstacks_jax.baselines.seeds import run_baseline_seeds
+
+    out = run_baseline_seeds(options.config, options.workdir, options.seeds, train=train,
+                             evaluate=evaluate, on_log=on_log,
+                             show_progress=options.progress)
+    if train:
+        print(f"trained seeds {list(options.seeds)} to step {out['step']} in one program; "
+              f"work directories {', '.join(out['workdirs'])}")
+    for report, directory in zip(out["evals"] or [], out["workdirs"]):
+        _print_baseline_report(report, directory)
 
 
 def _run_command(options: Options) -> None:

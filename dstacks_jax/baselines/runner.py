@@ -25,7 +25,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Any, Callable, NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Sequence
 
 import jax
 import numpy as np
@@ -38,6 +38,9 @@ from dstacks_jax.configs import (ConfigError, DataConfig, EnvConfig, EvalConfig,
                                  ExperimentConfig, from_dict, to_dict)
 from dstacks_jax.data.episodes import split_by_episode
 from dstacks_jax.data.normalizers import fit_data_normalizers
+
+if TYPE_CHECKING:
+    from dstacks_jax.monitoring.progress import Progress
 
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
@@ -247,56 +250,101 @@ def _metric_key(method_name: str, name: str) -> str:
     return f"train/{name}" if "/" in name else f"train/{method_name}/{name}"
 
 
+class RunLog:
+    """One work directory's training record: metrics.jsonl (cut back to the step a run resumes
+    from), TensorBoard scalars and orbax checkpoints. A single run keeps one; a seed group
+    (`baselines.seeds`) one per seed, fed by the same loop (`train_loop`)."""
+
+    def __init__(self, method_name: str, workdir: str, data: MethodData, resolved: dict,
+                 step: int, on_log: Callable[[dict], None] | None = None):
+        from dstacks_jax.loop import _truncate_jsonl
+
+        self.method_name, self.workdir, self.data, self.resolved = (method_name, workdir, data,
+                                                                    resolved)
+        self.on_log = on_log
+        self.metrics_path = os.path.join(workdir, METRICS_FILE)
+        self.checkpoint_dir = os.path.join(workdir, CHECKPOINT_DIR)
+        _truncate_jsonl(self.metrics_path, step)
+        self.resumed_step = step
+        self.writer = None  # opened at the first record: a finished run resumed adds no file
+
+    def log(self, step: int, metrics: dict, steps_per_second: float, elapsed_s: float) -> None:
+        """Appends one record of host metrics; a non-finite one is a TrainingError."""
+        from dstacks_jax.loop import _append_jsonl, _numeric
+        from dstacks_jax.monitoring.tensorboard import SummaryWriter
+        from dstacks_jax.train import TrainingError
+
+        values = {_metric_key(self.method_name, k): float(v) for k, v in metrics.items()}
+        bad = sorted(k for k, v in values.items() if not np.isfinite(v))
+        if bad:
+            raise TrainingError(f"{self.method_name}: non-finite {bad} by step {step} "
+                                f"({self.workdir})")
+        record = {"step": step, "steps_per_second": steps_per_second, "elapsed_s": elapsed_s,
+                  **values}
+        _append_jsonl(self.metrics_path, record)
+        if self.writer is None:
+            # hides what an earlier process logged after the checkpoint this run resumed from
+            self.writer = SummaryWriter(os.path.join(self.workdir, TENSORBOARD_DIR),
+                                        start_step=self.resumed_step + 1)
+        self.writer.scalars(_numeric(record), step)
+        self.writer.flush()
+        if self.on_log is not None:
+            self.on_log(record)
+
+    def checkpoint(self, step: int, state: Any) -> None:
+        save_method_checkpoint(self.checkpoint_dir, step, state, self.data, self.resolved)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def train_loop(train_steps: Callable, state: Any, keys_at: Callable[[int], jax.Array],
+               step: int, cfg: BaselineTrainConfig, steps_per_call: int,
+               logs: Sequence[RunLog], run_slice: Callable[[Any, int], Any],
+               progress: Progress) -> tuple[int, Any]:
+    """Calls train_steps(state, keys_at(step)) until cfg.steps, logging and checkpointing run i
+    (logs[i]) from run_slice(tree, i) of the metrics and the state (one run: the tree itself;
+    a seed group: its i-th seed). Returns (step, state)."""
+    start = last_time = time.perf_counter()
+    last_step = step
+    while step < cfg.steps:
+        state, metrics = train_steps(state, keys_at(step))
+        step += steps_per_call
+        if step % cfg.log_every == 0 or step >= cfg.steps:
+            host = jax.device_get(metrics)
+            now = time.perf_counter()
+            speed = (step - last_step) / (now - last_time)
+            for index, run_log in enumerate(logs):
+                run_log.log(step, run_slice(host, index), speed, now - start)
+            progress.update(step)
+            last_time, last_step = now, step
+        if step % cfg.checkpoint_every == 0 or step >= cfg.steps:
+            for index, run_log in enumerate(logs):
+                run_log.checkpoint(step, run_slice(state, index))
+    return step, state
+
+
 def train_method(method: OfflineMethod, steps_per_call: int, experiment: BaselineExperiment,
                  data: MethodData, workdir: str, resolved: dict, *,
                  on_log: Callable[[dict], None] | None = None, progress: bool = False
                  ) -> tuple[int, Any]:
     """Trains to train.steps, resuming from the work directory's checkpoint; (step, state)."""
-    from dstacks_jax.loop import _append_jsonl, _numeric, _truncate_jsonl
     from dstacks_jax.monitoring.progress import Progress
-    from dstacks_jax.monitoring.tensorboard import SummaryWriter
-    from dstacks_jax.train import TrainingError
 
-    cfg = experiment.train
     init_key, train_key = jax.random.split(jax.random.PRNGKey(experiment.seed))
-    checkpoint_dir = os.path.join(workdir, CHECKPOINT_DIR)
-    restored = restore_method_checkpoint(checkpoint_dir, method, init_key, resolved)
+    restored = restore_method_checkpoint(os.path.join(workdir, CHECKPOINT_DIR), method,
+                                         init_key, resolved)
     step, state = restored if restored is not None else (0, jax.jit(method.init)(init_key))
-    metrics_path = os.path.join(workdir, METRICS_FILE)
-    _truncate_jsonl(metrics_path, step)
-    writer, start = None, time.perf_counter()
-    last_time, last_step = start, step
-    bar = Progress(cfg.steps, "train", enabled=progress, initial=step)
+    run_log = RunLog(experiment.method, workdir, data, resolved, step, on_log)
+    bar = Progress(experiment.train.steps, "train", enabled=progress, initial=step)
     try:
-        while step < cfg.steps:
-            state, metrics = method.train_steps(state, jax.random.fold_in(train_key, step))
-            step += steps_per_call
-            if step % cfg.log_every == 0 or step >= cfg.steps:
-                values = {_metric_key(experiment.method, k): float(v)
-                          for k, v in jax.device_get(metrics).items()}
-                bad = sorted(k for k, v in values.items() if not np.isfinite(v))
-                if bad:
-                    raise TrainingError(f"{experiment.method}: non-finite {bad} by step {step}")
-                now = time.perf_counter()
-                record = {"step": step, "steps_per_second": (step - last_step) / (now - last_time),
-                          "elapsed_s": now - start, **values}
-                _append_jsonl(metrics_path, record)
-                if writer is None:
-                    writer = SummaryWriter(os.path.join(workdir, TENSORBOARD_DIR),
-                                           start_step=last_step + 1)
-                writer.scalars(_numeric(record), step)
-                writer.flush()
-                bar.update(step)
-                if on_log is not None:
-                    on_log(record)
-                last_time, last_step = now, step
-            if step % cfg.checkpoint_every == 0 or step >= cfg.steps:
-                save_method_checkpoint(checkpoint_dir, step, state, data, resolved)
+        return train_loop(method.train_steps, state,
+                          lambda at: jax.random.fold_in(train_key, at), step, experiment.train,
+                          steps_per_call, [run_log], lambda tree, _: tree, bar)
     finally:
         bar.close()
-        if writer is not None:
-            writer.close()
-    return step, state
+        run_log.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -307,27 +355,36 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
                     workdir: str | None = None, step: int | None = None) -> dict:
     """Batched closed-loop evaluation of policy(state) on eval.num_episodes seeds; writes
     eval.json and scores.png (Maze2D: rollouts.png) into `workdir` if given."""
-    from dstacks_jax.envs import plots
     from dstacks_jax.envs.evaluate import make_evaluate
-    from dstacks_jax.experiment.environment import env_name_for, make_experiment_env
-    from dstacks_jax.experiment.evaluation import maze2d_goal_reaching
-    from dstacks_jax.report import library_versions
+    from dstacks_jax.experiment.environment import make_experiment_env
 
-    stack_view = experiment.as_experiment()
-    env = make_experiment_env(stack_view)
+    env = make_experiment_env(experiment.as_experiment())
     ecfg = experiment.eval
     run = make_evaluate(method.policy(state), env, ecfg.num_episodes,
                         max_steps=ecfg.max_steps or None, backend=ecfg.backend,
                         return_trajectories=True)
     start = time.perf_counter()
     result = run(jax.random.PRNGKey(ecfg.seed))
-    wall = time.perf_counter() - start
-    name = env_name_for(stack_view)
+    report = evaluation_report(method, experiment, result, time.perf_counter() - start, step)
+    if workdir is not None:
+        write_evaluation(workdir, experiment, result, report)
+    return report
+
+
+def evaluation_report(method: OfflineMethod, experiment: BaselineExperiment, result: Any,
+                      wall_time_s: float, step: int | None) -> dict:
+    """eval.json's content for one run's EvalResult."""
+    from dstacks_jax.experiment.environment import env_name_for
+    from dstacks_jax.experiment.evaluation import maze2d_goal_reaching
+    from dstacks_jax.report import library_versions
+
+    name = env_name_for(experiment.as_experiment())
+    ecfg = experiment.eval
     report = {
         "method": experiment.method, "env": name, "dataset": experiment.data.name,
         "step": step, "num_episodes": ecfg.num_episodes, "eval_seed": ecfg.seed,
         "backend": result.backend, "device": str(jax.devices()[0].device_kind),
-        "wall_time_s": wall, "returns": [float(r) for r in result.returns],
+        "wall_time_s": wall_time_s, "returns": [float(r) for r in result.returns],
         "lengths": [int(n) for n in result.lengths],
         "scores": [float(s) for s in result.scores],
         "score_mean": result.score_mean, "score_stderr": result.score_stderr,
@@ -336,13 +393,20 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
     }
     report.update(dict(method.derived))
     report.update(maze2d_goal_reaching(name, result))
-    if workdir is None:
-        return report
+    return report
+
+
+def write_evaluation(workdir: str, experiment: BaselineExperiment, result: Any,
+                     report: dict) -> None:
+    """eval.json, the evaluation's TensorBoard scalars and scores.png (Maze2D: rollouts.png)."""
+    from dstacks_jax.envs import plots
+
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, EVAL_FILE), "w") as f:
         json.dump(report, f, indent=2)
-    if step is not None:
+    if report["step"] is not None:
         _log_evaluation(workdir, report)
+    name, ecfg = report["env"], experiment.eval
     label = f"{experiment.method} {experiment.data.name or name}"
     fig = plots.plot_score_bars({label: (report["score_mean"], report["score_stderr"])},
                                 title=f"{label}: {ecfg.num_episodes} episodes")
@@ -355,7 +419,6 @@ def evaluate_method(method: OfflineMethod, state: Any, experiment: BaselineExper
                                   [np.asarray(traj.goals[i]) for i in range(count)],
                                   [f"score {report['scores'][i]:.0f}" for i in range(count)])
         fig.savefig(os.path.join(workdir, "rollouts.png"), dpi=100)
-    return report
 
 
 def _log_evaluation(workdir: str, report: dict) -> None:
