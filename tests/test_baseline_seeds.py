@@ -15,7 +15,7 @@ from dstacks_jax.baselines.seeds import run_baseline_seeds
 from dstacks_jax.checkpoints import CheckpointError
 from dstacks_jax.configs import ConfigError
 
-from test_baselines_runner import _config, _dataset, _dstacks, BASELINES
+from test_baselines_runner import _cli_flags, _config, _dataset, _dstacks
 
 # Vmapping over seeds batches the GEMMs differently; a few Adam steps stay within this.
 ATOL = 1e-5
@@ -105,12 +105,7 @@ def test_a_group_resumes_in_lock_step_and_rejects_seeds_at_different_steps(tmp_p
 def test_cli_runs_and_evaluates_a_baseline_seed_group(tmp_path):
     path = _dataset(tmp_path, 4, 2, 2)
     workdir = tmp_path / "work"
-    flags = [f"--config={BASELINES}:bc,maze2d-umaze,budget=smoke", f"--workdir={workdir}",
-             f"--config.data.path={path}", "--config.train.steps=4", "--config.train.log_every=2",
-             "--config.train.checkpoint_every=2", "--config.method_config.steps_per_call=2",
-             "--config.method_config.hidden_sizes=(8,)", "--config.eval.num_episodes=2",
-             "--config.eval.max_steps=3", "--config.eval.backend=cpu", "--noprogress",
-             "--seeds=0,1"]
+    flags = _cli_flags(path, workdir) + ["--config.eval.backend=cpu", "--seeds=0,1"]
     result = _dstacks("run", *flags)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "seed 1 step 4: policy/loss=" in result.stdout

@@ -110,15 +110,20 @@ def _dstacks(*args, cwd=ROOT):
                           text=True, env=env, timeout=900, cwd=cwd)
 
 
+def _cli_flags(path: str, workdir) -> list[str]:
+    """A tiny BC run on the synthetic Maze2D file: 4 steps, 2 episodes of 3 steps."""
+    return [f"--config={BASELINES}:bc,maze2d-umaze,budget=smoke", f"--workdir={workdir}",
+            f"--config.data.path={path}", "--config.train.steps=4", "--config.train.log_every=2",
+            "--config.train.checkpoint_every=2", "--config.method_config.steps_per_call=2",
+            "--config.method_config.hidden_sizes=(8,)", "--config.eval.num_episodes=2",
+            "--config.eval.max_steps=3", "--noprogress"]
+
+
 @pytest.mark.slow  # four CLI processes
 def test_cli_runs_a_baseline_and_reports_unregistered_methods(tmp_path):
     path = _dataset(tmp_path, 4, 2, 2)
     workdir = tmp_path / "work"
-    flags = [f"--config={BASELINES}:bc,maze2d-umaze,budget=smoke", f"--workdir={workdir}",
-             f"--config.data.path={path}", "--config.train.steps=4", "--config.train.log_every=2",
-             "--config.train.checkpoint_every=2", "--config.method_config.steps_per_call=2",
-             "--config.method_config.hidden_sizes=(8,)", "--config.eval.num_episodes=2",
-             "--config.eval.max_steps=3", "--noprogress"]
+    flags = _cli_flags(path, workdir)
     result = _dstacks("run", *flags)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "step 4: policy/loss=" in result.stdout and "bc on maze2d-umaze" in result.stdout
