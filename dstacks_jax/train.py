@@ -116,12 +116,14 @@ def init_seed_states(stack: DecisionStack, cfg: TrainConfig, keys: jax.Array) ->
 
 
 def seed_state(states: TrainState, index: int) -> TrainState:
-    """Seed `index`'s TrainState out of a seed-stacked one (leaves [S, ...] -> [...])."""
+    """Seed `index`'s TrainState out of a seed-stacked one (leaves [S, ...] -> [...]); any
+    seed-stacked pytree works (a baseline's train state too)."""
     return jax.tree_util.tree_map(lambda x: x[index], states)
 
 
 def stack_seed_states(states: list[TrainState]) -> TrainState:
-    """Per-seed TrainStates (same structure) -> one with a leading seed axis."""
+    """Per-seed TrainStates (same structure) -> one with a leading seed axis; any pytrees of
+    one structure work (a baseline's train states too)."""
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
 
 

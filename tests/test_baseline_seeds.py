@@ -132,6 +132,7 @@ def test_diffusion_methods_train_and_evaluate_as_a_seed_group(name):
     from dstacks_jax.baselines import diffuser as df
     from dstacks_jax.baselines.seeds import swept_policy
     from dstacks_jax.envs.evaluate import make_sweep_evaluate
+    from dstacks_jax.train import stack_seed_states
 
     from test_baselines_diffusion import TINY_DD, TINY_DIFFUSER, _locomotion_data
 
@@ -140,7 +141,7 @@ def test_diffusion_methods_train_and_evaluate_as_a_seed_group(name):
     method = build()
     keys = [jax.random.PRNGKey(s) for s in (0, 1)]
     alone = [method.init(k) for k in keys]
-    stacked = jax.tree.map(lambda *x: jax.numpy.stack(x), *alone)
+    stacked = stack_seed_states(alone)
     train_keys = jax.numpy.stack([jax.random.fold_in(k, 7) for k in keys])
     stacked, _ = jax.jit(jax.vmap(method.train_steps))(stacked, train_keys)
     alone = [method.train_steps(s, k)[0] for s, k in zip(alone, train_keys)]

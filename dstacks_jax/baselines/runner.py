@@ -325,6 +325,13 @@ def train_loop(train_steps: Callable, state: Any, keys_at: Callable[[int], jax.A
     return step, state
 
 
+def run_keys(experiment: BaselineExperiment) -> tuple[jax.Array, jax.Array]:
+    """(init key, train key) of a run with `experiment.seed`: a run alone and the same seed in a
+    seed group derive them here, so the two make the same updates."""
+    init_key, train_key = jax.random.split(jax.random.PRNGKey(experiment.seed))
+    return init_key, train_key
+
+
 def train_method(method: OfflineMethod, steps_per_call: int, experiment: BaselineExperiment,
                  data: MethodData, workdir: str, resolved: dict, *,
                  on_log: Callable[[dict], None] | None = None, progress: bool = False
@@ -332,7 +339,7 @@ def train_method(method: OfflineMethod, steps_per_call: int, experiment: Baselin
     """Trains to train.steps, resuming from the work directory's checkpoint; (step, state)."""
     from dstacks_jax.monitoring.progress import Progress
 
-    init_key, train_key = jax.random.split(jax.random.PRNGKey(experiment.seed))
+    init_key, train_key = run_keys(experiment)
     restored = restore_method_checkpoint(os.path.join(workdir, CHECKPOINT_DIR), method,
                                          init_key, resolved)
     step, state = restored if restored is not None else (0, jax.jit(method.init)(init_key))
@@ -479,7 +486,7 @@ def evaluate_baseline_workdir(config: Any, workdir: str) -> dict:
     from dstacks_jax.checkpoints import CheckpointError
 
     run = prepare_baseline(config, workdir)
-    init_key, _ = jax.random.split(jax.random.PRNGKey(run.experiment.seed))
+    init_key, _ = run_keys(run.experiment)
     restored = restore_method_checkpoint(os.path.join(workdir, CHECKPOINT_DIR), run.method,
                                          init_key, run.resolved)
     if restored is None:

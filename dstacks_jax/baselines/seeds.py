@@ -32,13 +32,14 @@ from dstacks_jax.baselines.method import MethodData, OfflineMethod
 from dstacks_jax.baselines.runner import (CHECKPOINT_DIR, BaselineExperiment, RunLog,
                                           build_method_data, evaluation_report, parse_baseline,
                                           resolved_config, restore_method_checkpoint,
-                                          train_loop, write_evaluation,
+                                          run_keys, train_loop, write_evaluation,
                                           write_resolved_config)
 from dstacks_jax.checkpoints import CheckpointError
 from dstacks_jax.configs import ConfigError
 from dstacks_jax.envs.evaluate import ParamPolicy
 from dstacks_jax.experiment.datasets import DATA_RECORD_FILE, write_data_record
 from dstacks_jax.experiment.seeds import check_seeds, seed_workdirs
+from dstacks_jax.train import seed_state, stack_seed_states
 
 
 class BaselineSeeds(NamedTuple):
@@ -72,23 +73,9 @@ def prepare_baseline_seeds(config: Any, workdir: str, seeds: Sequence[int],
     return BaselineSeeds(experiments, method_cfg, data, method, resolved, workdirs)
 
 
-def _stack(trees: Sequence[Any]) -> Any:
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-def _seed_slice(tree: Any, index: int) -> Any:
-    return jax.tree.map(lambda leaf: leaf[index], tree)
-
-
-def _seed_keys(experiment: BaselineExperiment) -> tuple[jax.Array, jax.Array]:
-    """(init key, train key) of a run with this experiment's seed (as `train_method`)."""
-    init_key, train_key = jax.random.split(jax.random.PRNGKey(experiment.seed))
-    return init_key, train_key
-
-
 def _restore_group(group: BaselineSeeds) -> list[tuple[int, Any] | None]:
     return [restore_method_checkpoint(os.path.join(d, CHECKPOINT_DIR), group.method,
-                                      _seed_keys(e)[0], r)
+                                      run_keys(e)[0], r)
             for d, e, r in zip(group.workdirs, group.experiments, group.resolved)]
 
 
@@ -113,10 +100,10 @@ def train_baseline_seeds(group: BaselineSeeds, *, on_log: Callable[[int, dict], 
     step = _group_step(group, restored)
     if step == 0:
         init = jax.jit(group.method.init)
-        state = _stack([init(_seed_keys(e)[0]) for e in group.experiments])
+        state = stack_seed_states([init(run_keys(e)[0]) for e in group.experiments])
     else:
-        state = _stack([r[1] for r in restored])
-    train_keys = jnp.stack([_seed_keys(e)[1] for e in group.experiments])
+        state = stack_seed_states([r[1] for r in restored])
+    train_keys = jnp.stack([run_keys(e)[1] for e in group.experiments])
     fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
     seeds = [e.seed for e in group.experiments]
     logs = [RunLog(e.method, d, group.data, r, step,
@@ -128,7 +115,7 @@ def train_baseline_seeds(group: BaselineSeeds, *, on_log: Callable[[int, dict], 
     try:
         return train_loop(jax.jit(jax.vmap(group.method.train_steps)), state,
                           lambda at: fold(train_keys, at), step, first.train,
-                          group.method_cfg.steps_per_call, logs, _seed_slice, bar)
+                          group.method_cfg.steps_per_call, logs, seed_state, bar)
     finally:
         bar.close()
         for run_log in logs:
@@ -199,6 +186,6 @@ def run_baseline_seeds(config: Any, workdir: str, seeds: Sequence[int], *,
             raise CheckpointError(f"no checkpoint found in "
                                   f"{[os.path.join(d, CHECKPOINT_DIR) for d in missing]}")
         step = _group_step(group, restored)
-        state = _stack([r[1] for r in restored])
+        state = stack_seed_states([r[1] for r in restored])
     evals = evaluate_baseline_seeds(group, state, step) if evaluate else None
     return {"step": step, "workdirs": group.workdirs, "evals": evals}
