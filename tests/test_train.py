@@ -177,7 +177,14 @@ def test_nan_in_a_batch_stops_training_naming_module_and_step(key):
 def test_checkpoint_round_trip_is_exact(tmp_path, key):
     stack, dataset, cfg = _setup(("diffusion", "transformer", "transformer"))
     state = init_train_state(stack, cfg, key)
-    state, _ = make_train_step(stack, cfg)(state, dataset)
+    # A state unlike its init in every float leaf (weights, EMA, Adam moments) and in its step,
+    # as a trained one is: built on the host, since compiling the fused step of this stack would
+    # only slow the test, and the round trip must hold for any values.
+    rng = np.random.default_rng(0)
+    state = jax.tree_util.tree_map(
+        lambda x: (x + rng.standard_normal(x.shape).astype(x.dtype)
+                   if jnp.issubdtype(x.dtype, jnp.floating) else x), state)
+    state = dataclasses.replace(state, step=jnp.int32(1))
     checkpoints.save_checkpoint(str(tmp_path), state, stack, cfg)
     restored_stack, restored, restored_cfg, meta = checkpoints.load_checkpoint(str(tmp_path))
     assert restored_stack.config == stack.config
