@@ -413,7 +413,10 @@ _DATASET_NOTE = (
     "summary of its own differs from the summarised one of its machine only in the policy folder "
     "it recorded (an absolute path in files written before that was made relative): the CPU "
     "machine's regenerated walker2d-medium and halfcheetah-medium agree with their summaries in "
-    "every statistic, the GPU machine's unsummarised files in their episode counts. Runs made "
+    "every statistic, the GPU machine's unsummarised files in their episode counts. The "
+    "medium-expert files of the GPU machine that ran those rows' Diffuser cells (hopper "
+    "f655903a, walker2d eb59b97e, halfcheetah 4ca6b5bd) were not kept for a summary; their "
+    "data.json records the same episode and step counts as the CPU machine's files. Runs made "
     "since runs hash their arrays (data.json's arrays_sha256) count files that differ only in "
     "metadata as the same data.")
 
