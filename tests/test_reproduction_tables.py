@@ -166,7 +166,10 @@ def _record_data(runs: str, key: str, seed: int, sha256: str, episodes: int) -> 
         json.dump({"sha256": sha256, "episodes": episodes, "steps": 1000}, f)
 
 
-def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp_path):
+def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp_path,
+                                                                            monkeypatch):
+    monkeypatch.setattr(rt, "summarised_file_hashes",
+                        lambda: frozenset({"a" * 12, "b" * 12}))
     runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
                              "bc": ([60.0, 62.0, 64.0], 0.2)})
     for seed in range(3):
@@ -188,6 +191,23 @@ def test_the_training_data_of_each_cell_is_shown_and_mixed_files_are_flagged(tmp
     text, _ = rt.render(table, rt.table_cells(table, runs))
     assert ("| maze2d-umaze | aaaaaaaaaaaa (100 episodes) | aaaaaaaaaaaa (100 episodes); "
             "bbbbbbbbbbbb (100 episodes); 1 seed(s) not recorded |") in text
+
+
+def test_files_without_a_committed_summary_are_marked(tmp_path):
+    summaries = os.path.join(ROOT, rt.TABLE_DATASET_SUMMARIES)
+    name = sorted(n for n in os.listdir(summaries) if n.endswith(".json"))[0]
+    with open(os.path.join(summaries, name)) as f:
+        summarised = json.load(f)["sha256"]
+    assert summarised[:12] in rt.summarised_file_hashes()
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "bc": ([60.0, 62.0, 64.0], 0.2)})
+    for seed in range(3):
+        _record_data(runs, "stack", seed, summarised, 100)
+        _record_data(runs, "bc", seed, "c" * 64, 100)
+    table = rt.TABLES[0]
+    text, _ = rt.render(table, rt.table_cells(table, runs))
+    assert (f"| maze2d-umaze | {summarised[:12]} (100 episodes) | "
+            "cccccccccccc (100 episodes; no summary) |") in text
 
 
 def test_each_cell_states_its_compute_minutes_and_devices(tmp_path):

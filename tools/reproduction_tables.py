@@ -25,6 +25,8 @@ import argparse
 import dataclasses
 import datetime
 import filecmp
+import functools
+import glob
 import json
 import os
 import re
@@ -414,9 +416,9 @@ _DATASET_NOTE = (
     "it recorded (an absolute path in files written before that was made relative): the CPU "
     "machine's regenerated walker2d-medium and halfcheetah-medium agree with their summaries in "
     "every statistic, the GPU machine's unsummarised files in their episode counts. The "
-    "medium-expert files of the GPU machine that ran those rows' Diffuser cells (hopper "
-    "f655903a, walker2d eb59b97e, halfcheetah 4ca6b5bd) were not kept for a summary; their "
-    "data.json records the same episode and step counts as the CPU machine's files. Runs made "
+    "medium-expert files of the GPU machine that ran those rows' Diffuser cells were not kept "
+    "for a summary (the training-data table marks them \"no summary\"); their data.json "
+    "records the same episode and step counts as the CPU machine's files. Runs made "
     "since runs hash their arrays (data.json's arrays_sha256) count files that differ only in "
     "metadata as the same data.")
 
@@ -932,8 +934,28 @@ def _data_file(record: dict) -> str:
     return f"{record['sha256']} ({record['episodes']:,} episodes)"
 
 
+@functools.cache
+def summarised_file_hashes() -> frozenset[str]:
+    """The 12-digit sha256 prefixes, of the file and of its arrays, of every dataset file that
+    has a summary under TABLE_DATASET_SUMMARIES or DATASET_SUMMARIES."""
+    hashes = set()
+    for folder in (TABLE_DATASET_SUMMARIES, DATASET_SUMMARIES):
+        for path in sorted(glob.glob(os.path.join(ROOT, folder, "*.json"))):
+            with open(path) as f:
+                summary = json.load(f)
+            hashes.update(summary[key][:12] for key in ("sha256", "arrays_sha256")
+                          if summary.get(key))
+    return frozenset(hashes)
+
+
+def has_summary(record: dict) -> bool:
+    """Whether a run's data_file record names a file (or the arrays of one) with a summary."""
+    return bool({record["sha256"], record.get("arrays_sha256")} & summarised_file_hashes())
+
+
 def _data_entry(cell: dict) -> str:
-    entries = [_data_file(f) for f in cell["data_files"]]
+    entries = [_data_file(f) if has_summary(f) else _data_file(f)[:-1] + "; no summary)"
+               for f in cell["data_files"]]
     if cell["data_unrecorded"]:
         entries.append("not recorded" if not entries else
                        f"{cell['data_unrecorded']} seed(s) not recorded")
@@ -1018,7 +1040,9 @@ def render(table: Table, cells: dict) -> tuple[str, dict]:
             "than it would alone.", datasets, columns, cells, _minutes_entry)
         lines += _cell_statistics(
             "Training data: the dataset file of each cell (sha256 prefix and episodes, from each "
-            "run's data.json; runs collected before runs recorded it show \"not recorded\").",
+            "run's data.json; runs collected before runs recorded it show \"not recorded\"; "
+            "\"no summary\": neither results/reproduction/datasets/ nor results/datasets/ "
+            "summarises that file).",
             datasets, columns, cells, _data_entry)
         lines += _mixed_data_lines(datasets, columns, cells)
     lines += ["## The paper's claims at this budget", ""]
