@@ -353,6 +353,73 @@ def test_a_missing_variant_retrains_its_source_unless_the_work_root_holds_checkp
     assert len(variants) == 2 and not any(line.startswith("dstacks run") for line in variants)
 
 
+def _write_training_log(run_dir, loss: float, seconds: float = 1.0) -> None:
+    with open(os.path.join(run_dir, "metrics.jsonl"), "w") as f:
+        for step in (100, 200):
+            f.write(json.dumps({"step": step, "train/observation/loss": loss / step,
+                                "elapsed_s": seconds * step, "steps_per_second": 1 / seconds})
+                    + "\n")
+
+
+def _stack_lines(lines: list[str]) -> list[str]:
+    """The lines that run the (transformer-action) stack cell or its goal-schedule variants."""
+    marks = ("maze2d-umaze/stack ", "maze2d-umaze/stack/", "maze2d-umaze/stack_progressive_only",
+             "maze2d-umaze/stack_no_goal_schedule")
+    return [line for line in lines if any(mark in line for mark in marks)]
+
+
+def test_a_retrained_source_takes_every_variant_along_committed_ones_too(tmp_path):
+    # stack_progressive_only is committed, stack_no_goal_schedule is not: the stack retrains
+    # (work holds no checkpoints of it), so both variants must follow the new training.
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5),
+                             "bc": ([60.0, 62.0, 61.0], None)})
+    lines = _missing(tmp_path, runs, str(tmp_path / "work"))
+    chained = _stack_lines(lines)
+    assert len(chained) == 1 and chained[0].startswith("dstacks run")
+    assert "stack_progressive_only" in chained[0] and "stack_no_goal_schedule" in chained[0]
+
+
+def test_a_variant_evaluated_from_another_training_is_rejected_and_listed(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5),
+                             "stack_no_goal_schedule": ([60.0, 70.0, 80.0], 0.6)})
+    cell = os.path.join(runs, "maze2d", "maze2d-umaze")
+    for seed in range(3):
+        # the same training logged at other speeds (another machine, a resumed run) is the same
+        _write_training_log(os.path.join(cell, "stack", f"seed_{seed}"), 1.0, seconds=1.0)
+        for key in ("stack_progressive_only", "stack_no_goal_schedule"):
+            _write_training_log(os.path.join(cell, key, f"seed_{seed}"), 1.0, seconds=3.0)
+    maze = rt.TABLES[0]
+    rt.table_cells(maze, runs)
+    assert not _stack_lines(_missing(tmp_path, runs, str(tmp_path / "work")))
+    # the stack cell retrained and collected alone: its variants are stale
+    _write_training_log(os.path.join(cell, "stack", "seed_1"), 2.0)
+    with pytest.raises(rt.report.ReportError, match=r"stack_progressive_only: seed_1 evaluated "
+                                                    r"another training than stack/"):
+        rt.table_cells(maze, runs)
+    chained = _stack_lines(_missing(tmp_path, runs, str(tmp_path / "work")))
+    assert len(chained) == 1 and chained[0].startswith("dstacks run")
+    assert "stack_progressive_only" in chained[0] and "stack_no_goal_schedule" in chained[0]
+
+
+def test_a_source_finished_in_the_work_root_reruns_its_committed_variants_until_collected(
+        tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5),
+                             "stack_no_goal_schedule": ([60.0, 70.0, 80.0], 0.6)})
+    work = tmp_path / "work"
+    new_stack = work / "maze2d" / "maze2d-umaze" / "stack"
+    for seed in range(3):
+        _write_run(str(new_stack / f"seed_{seed}"), _stack_config(0.1, 0.5), seed, 95.0, 0.0)
+        (new_stack / f"seed_{seed}" / "checkpoints").mkdir()
+    variants = _stack_lines(_missing(tmp_path, runs, str(work)))
+    # evaluation only, from the new training's checkpoints
+    assert len(variants) == 2 and not any("dstacks run" in line for line in variants)
+    rt.collect(str(work), runs, rt.TABLES[:1])
+    assert not _stack_lines(_missing(tmp_path, runs, str(work)))
+
+
 def test_missing_rejects_an_unknown_table_or_dataset(capsys):
     for flag in (["--table", "maze3d"], ["--dataset", "hopper-easy"]):
         with pytest.raises(SystemExit):

@@ -800,7 +800,10 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
     others. A baseline column's seeds are separate lines. A column that evaluates another
     column's checkpoints follows that column on its line (seed by seed when both run per seed)
     unless work_root holds finished runs of it, every seed with its checkpoints (committed runs
-    keep none): the source is then retrained, and its cell replaced when collected. A cell
+    keep none): the source is then retrained, and its cell replaced when collected, so every
+    column that evaluates its checkpoints follows it, committed ones too, as does a committed
+    variant whose source waits finished in work_root or whose training log differs from its
+    source's (stale_variant_seeds). A cell
     whose runs work_root holds finished is left out (collect it). A column
     that reads several columns' checkpoints runs once work_root holds all of them: until then
     its sources' lines are printed and the cell is added to `waiting` (run --missing again
@@ -829,34 +832,50 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                     os.path.isdir(os.path.join(source_dir, seed, "checkpoints"))
                     for seed in seeds))
 
-            chains: dict[str, list[Column]] = {}  # source key -> its missing dependents
+            def fresh_in_work(column: Column) -> bool:
+                # A finished training in work_root that --collect would copy over the cell.
+                source_dir = os.path.join(work_root, table.name, dataset, column.key)
+                seeds = finished_seeds(source_dir)
+                return len(seeds) >= MIN_SEEDS and not _already_collected(
+                    source_dir, os.path.join(runs_dir, table.name, dataset, column.key), seeds)
+
+            sources_of = {c.key: _source_columns(c, table.columns) for c in table.columns}
+            variants = [c for c in table.columns if sources_of[c.key]]
+            # Trainings to run: every missing source-less cell, then (below) every source of a
+            # variant that must run whose finished checkpoints work_root lacks.
+            trained = {c.key for c in table.columns if not sources_of[c.key] and missing(c)
+                       and not finished_in_work(c, checkpoints=False)}
+            # A variant runs when its cell is missing, when its committed runs were evaluated
+            # from another training than its source's committed runs, or when its source is
+            # (re)trained now or waits in work_root to be collected: after --collect a variant
+            # and its source are always one training.
+            needed: set[str] = set()
+            changed = True
+            while changed:
+                changed = False
+                for column in variants:
+                    if column.key in needed or finished_in_work(column, checkpoints=False):
+                        continue
+                    sources = sources_of[column.key]
+                    if (missing(column) or stale_variant_seeds(runs_dir, table, dataset, column)
+                            or any(c.key in trained or fresh_in_work(c) for c in sources)):
+                        needed.add(column.key)
+                        changed = True
+                        trained.update(c.key for c in sources if not finished_in_work(c))
             for column in table.columns:
-                sources = _source_columns(column, table.columns)
-                # Finished in work_root: collect it rather than run it again.
-                done = finished_in_work(column, checkpoints=False)
-                if not sources:
-                    if missing(column) and not done:
-                        chains.setdefault(column.key, [])
+                if column.key in trained:
+                    dependents = [c for c in variants if c.key in needed
+                                  and [s.key for s in sources_of[c.key]] == [column.key]]
+                    lines.extend(_chain(command(c) for c in [column, *dependents]) if dependents
+                                 else _per_seed(command(column)))
+            for column in variants:
+                if column.key not in needed:
                     continue
-                if not missing(column) or done:
-                    continue
-                # Finished source runs in work_root are collected with the variant, so the
-                # cells stay one training.
-                unfinished = [c for c in sources if not finished_in_work(c)]
-                if not unfinished:
+                sources = sources_of[column.key]
+                if not any(c.key in trained for c in sources):
                     lines.extend(_per_seed(command(column)))
-                elif len(sources) == 1:
-                    chains.setdefault(sources[0].key, []).append(column)
-                else:
-                    for source in unfinished:
-                        chains.setdefault(source.key, [])
-                    if waiting is not None:
-                        waiting.append(f"{table.name}/{dataset}/{column.key}")
-            for key, dependents in chains.items():
-                if not dependents:
-                    lines.extend(_per_seed(command(by_key[key])))
-                else:
-                    lines.extend(_chain(command(c) for c in [by_key[key], *dependents]))
+                elif len(sources) > 1 and waiting is not None:
+                    waiting.append(f"{table.name}/{dataset}/{column.key}")
     return lines
 
 
@@ -868,6 +887,40 @@ def _chain(commands: Iterable[str]) -> list[str]:
     if all(len(r) == MIN_SEEDS for r in runs):
         return [" && ".join(r[seed] for r in runs) for seed in range(MIN_SEEDS)]
     return [" && ".join(commands)]
+
+
+# Keys of a metrics.jsonl record that time the run rather than record the training.
+_TIMING_KEYS = frozenset({"steps_per_second", "elapsed_s"})
+
+
+def training_log(run_dir: str) -> list[dict] | None:
+    """A run's metrics.jsonl records less their timing keys (the same training logs the same
+    losses at every step wherever and whenever it ran), or None without the file."""
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return [{k: v for k, v in json.loads(line).items() if k not in _TIMING_KEYS}
+                for line in f if line.strip()]
+
+
+def stale_variant_seeds(runs_dir: str, table: Table, dataset: str, column: Column) -> list[str]:
+    """The seeds of a cell that evaluates one other column's checkpoints (a goal-schedule or
+    target-return variant, which copies its source's metrics.jsonl) whose training log differs
+    from its source's same seed in runs_dir: evaluated from another training than the one the
+    source cell now holds (the source was retrained and collected without it)."""
+    sources = _source_columns(column, table.columns)
+    if len(sources) != 1:
+        return []
+    variant_dir = os.path.join(runs_dir, table.name, dataset, column.key)
+    source_dir = os.path.join(runs_dir, table.name, dataset, sources[0].key)
+    stale = []
+    for seed in finished_seeds(variant_dir):
+        mine = training_log(os.path.join(variant_dir, seed))
+        theirs = training_log(os.path.join(source_dir, seed))
+        if mine is not None and theirs is not None and mine != theirs:
+            stale.append(seed)
+    return stale
 
 
 def table_cells(table: Table, runs_dir: str) -> dict:
@@ -883,6 +936,13 @@ def table_cells(table: Table, runs_dir: str) -> dict:
                 raise report.ReportError(f"{path}: expected one method and dataset, found "
                                          f"{[(r['dataset'], r['method']) for r in rows]}")
             row = rows[0]
+            stale = stale_variant_seeds(runs_dir, table, dataset, column)
+            if stale:
+                source = _source_columns(column, table.columns)[0].key
+                raise report.ReportError(
+                    f"{path}: {', '.join(stale)} evaluated another training than "
+                    f"{source}/ holds (their metrics.jsonl training records differ): rerun this "
+                    f"column from {source}'s checkpoints (`--missing WORK` lists it) or remove it")
             if table.check_runs is not None:
                 table.check_runs(column.key, row["dirs"])
             row["dirs"] = [os.path.relpath(d, runs_dir) for d in row["dirs"]]
