@@ -403,6 +403,19 @@ def test_a_variant_evaluated_from_another_training_is_rejected_and_listed(tmp_pa
     assert "stack_progressive_only" in chained[0] and "stack_no_goal_schedule" in chained[0]
 
 
+def test_the_command_reports_a_run_that_does_not_belong_without_a_traceback(tmp_path, capsys):
+    runs = tmp_path / "root" / rt.RUNS_DIR / "maze2d"
+    os.makedirs(runs.parent)
+    _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                      "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5)})
+    os.rename(tmp_path / "runs" / "maze2d", runs)
+    cell = runs / "maze2d-umaze"
+    _write_training_log(str(cell / "stack" / "seed_0"), 1.0)
+    _write_training_log(str(cell / "stack_progressive_only" / "seed_0"), 2.0)
+    assert rt.main(["--root", str(tmp_path / "root")]) == 2
+    assert "seed_0 evaluated another training than stack/" in capsys.readouterr().err
+
+
 def test_a_source_finished_in_the_work_root_reruns_its_committed_variants_until_collected(
         tmp_path):
     runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),

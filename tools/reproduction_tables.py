@@ -1212,16 +1212,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"in {args.missing}: run --missing again once the lines above finish "
                   f"({', '.join(waiting)})", file=sys.stderr)
         return 0
-    if args.check:
-        stale = check(runs_dir, out_dir)
-        for path in stale:
-            print(f"out of date: {path} (run python tools/reproduction_tables.py)")
-        return 1 if stale else 0
-    if args.collect:
-        for cell in collect(args.collect, runs_dir):
-            print(f"collected {os.path.relpath(cell, args.root)}")
-    for path in build(runs_dir, out_dir):
-        print(f"wrote {os.path.relpath(path, args.root)}")
+    try:
+        if args.check:
+            stale = check(runs_dir, out_dir)
+            for path in stale:
+                print(f"out of date: {path} (run python tools/reproduction_tables.py)")
+            return 1 if stale else 0
+        if args.collect:
+            for cell in collect(args.collect, runs_dir):
+                print(f"collected {os.path.relpath(cell, args.root)}")
+        for path in build(runs_dir, out_dir):
+            print(f"wrote {os.path.relpath(path, args.root)}")
+    except report.ReportError as error:  # a run that does not belong in its cell
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 
