@@ -433,6 +433,30 @@ def test_a_source_finished_in_the_work_root_reruns_its_committed_variants_until_
     assert not _stack_lines(_missing(tmp_path, runs, str(work)))
 
 
+def test_collect_refuses_to_split_a_source_from_its_variants(tmp_path):
+    runs = _cells(tmp_path, {"stack": ([90.0, 100.0, 110.0], 0.0),
+                             "stack_progressive_only": ([70.0, 80.0, 90.0], 0.5)})
+    committed = os.path.join(runs, "maze2d", "maze2d-umaze")
+    work = tmp_path / "work"
+    retrained = work / "maze2d" / "maze2d-umaze"
+    for seed in range(3):
+        for key in ("stack", "stack_progressive_only"):
+            _write_training_log(os.path.join(committed, key, f"seed_{seed}"), 1.0)
+        _write_run(str(retrained / "stack" / f"seed_{seed}"), _stack_config(0.1, 0.5), seed,
+                   95.0, 0.0)
+        _write_training_log(str(retrained / "stack" / f"seed_{seed}"), 2.0)
+    before = open(os.path.join(committed, "stack", "seed_0", "eval.json")).read()
+    with pytest.raises(rt.report.ReportError, match="stack_progressive_only .* nothing was copied"):
+        rt.collect(str(work), runs, rt.TABLES[:1])
+    assert open(os.path.join(committed, "stack", "seed_0", "eval.json")).read() == before
+    for seed in range(3):  # the variant evaluated from the new training: both are collected
+        _write_run(str(retrained / "stack_progressive_only" / f"seed_{seed}"),
+                   _stack_config(0.1, 0.0), seed, 85.0, 0.4)
+        _write_training_log(str(retrained / "stack_progressive_only" / f"seed_{seed}"), 2.0)
+    assert len(rt.collect(str(work), runs, rt.TABLES[:1])) == 2
+    rt.table_cells(rt.TABLES[0], runs)
+
+
 def test_missing_rejects_an_unknown_table_or_dataset(capsys):
     for flag in (["--table", "maze3d"], ["--dataset", "hopper-easy"]):
         with pytest.raises(SystemExit):

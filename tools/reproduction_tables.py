@@ -720,10 +720,13 @@ def finished_seeds(cell_dir: str) -> list[str]:
 def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> list[str]:
     """Copies RUN_FILES of every finished run (eval.json present) under
     work_root/<table>/<dataset>/<column>/seed_<s>/ into runs_dir with the same layout; returns the
-    cells copied."""
-    copied = []
+    cells copied. Copies nothing, raising report.ReportError, when a cell that evaluates another
+    column's checkpoints would end up from another training than that column's cell (a source
+    collected without its variants, or a variant without its retrained source)."""
+    plans = []  # (table, dataset, column, source folder, target folder, seeds)
     for table in tables:
         for dataset in table.datasets:
+            incoming = {}
             for column in table.columns:
                 source = os.path.join(work_root, table.name, dataset, column.key)
                 seeds = finished_seeds(source)
@@ -732,22 +735,41 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
                 target = os.path.join(runs_dir, table.name, dataset, column.key)
                 if _already_collected(source, target, seeds):
                     continue  # keeps the cell's collection record (and the diff) unchanged
-                if os.path.isdir(target):
-                    shutil.rmtree(target)
-                for seed in seeds:
-                    os.makedirs(os.path.join(target, seed))
-                    for name in RUN_FILES:
-                        path = os.path.join(source, seed, name)
-                        if os.path.exists(path):
-                            shutil.copy2(path, os.path.join(target, seed, name))
-                command = table.command(column, dataset, f"WORK/{table.name}")
-                with open(os.path.join(target, CELL_FILE), "w") as f:
-                    json.dump({"command": command, "seeds": seeds,
-                               "collected_utc": datetime.datetime.now(datetime.timezone.utc)
-                               .strftime("%Y-%m-%dT%H:%M:%SZ"),
-                               # where the seeds ran (their eval.json), not the collector
-                               "devices": _run_devices(target, seeds)}, f, indent=2)
-                copied.append(target)
+                incoming[column.key] = source
+                plans.append((table, dataset, column, source, target, seeds))
+
+            def after(key: str, incoming=incoming, table=table, dataset=dataset) -> str:
+                # A cell's folder once this collection is done.
+                return incoming.get(key, os.path.join(runs_dir, table.name, dataset, key))
+
+            for column in table.columns:
+                stale = stale_variant_seeds(runs_dir, table, dataset, column, after)
+                if stale and (column.key in incoming or any(
+                        c.key in incoming for c in _source_columns(column, table.columns))):
+                    source = _source_columns(column, table.columns)[0].key
+                    raise report.ReportError(
+                        f"collecting {work_root} would leave {table.name}/{dataset}/"
+                        f"{column.key} ({', '.join(stale)}) evaluated from another training "
+                        f"than {source}'s cell: run the lines `--missing {work_root}` prints "
+                        f"for it first; nothing was copied")
+    copied = []
+    for table, dataset, column, source, target, seeds in plans:
+        if os.path.isdir(target):
+            shutil.rmtree(target)
+        for seed in seeds:
+            os.makedirs(os.path.join(target, seed))
+            for name in RUN_FILES:
+                path = os.path.join(source, seed, name)
+                if os.path.exists(path):
+                    shutil.copy2(path, os.path.join(target, seed, name))
+        command = table.command(column, dataset, f"WORK/{table.name}")
+        with open(os.path.join(target, CELL_FILE), "w") as f:
+            json.dump({"command": command, "seeds": seeds,
+                       "collected_utc": datetime.datetime.now(datetime.timezone.utc)
+                       .strftime("%Y-%m-%dT%H:%M:%SZ"),
+                       # where the seeds ran (their eval.json), not the collector
+                       "devices": _run_devices(target, seeds)}, f, indent=2)
+        copied.append(target)
     return copied
 
 
@@ -904,16 +926,18 @@ def training_log(run_dir: str) -> list[dict] | None:
                 for line in f if line.strip()]
 
 
-def stale_variant_seeds(runs_dir: str, table: Table, dataset: str, column: Column) -> list[str]:
+def stale_variant_seeds(runs_dir: str, table: Table, dataset: str, column: Column,
+                        cell_dir: Callable[[str], str] | None = None) -> list[str]:
     """The seeds of a cell that evaluates one other column's checkpoints (a goal-schedule or
     target-return variant, which copies its source's metrics.jsonl) whose training log differs
-    from its source's same seed in runs_dir: evaluated from another training than the one the
-    source cell now holds (the source was retrained and collected without it)."""
+    from its source's same seed: evaluated from another training than the one the source cell
+    holds (the source was retrained and collected without it). cell_dir(column key) gives the
+    folder of each cell (default: runs_dir's)."""
     sources = _source_columns(column, table.columns)
     if len(sources) != 1:
         return []
-    variant_dir = os.path.join(runs_dir, table.name, dataset, column.key)
-    source_dir = os.path.join(runs_dir, table.name, dataset, sources[0].key)
+    folder = cell_dir or (lambda key: os.path.join(runs_dir, table.name, dataset, key))
+    variant_dir, source_dir = folder(column.key), folder(sources[0].key)
     stale = []
     for seed in finished_seeds(variant_dir):
         mine = training_log(os.path.join(variant_dir, seed))
