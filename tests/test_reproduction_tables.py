@@ -457,6 +457,25 @@ def test_collect_refuses_to_split_a_source_from_its_variants(tmp_path):
     rt.table_cells(rt.TABLES[0], runs)
 
 
+def test_collect_refuses_a_retrained_grid_source_without_its_assembled_cells(tmp_path):
+    grid = next(t for t in rt.TABLES if t.name == "arch-grid")
+    by_sources = {c.key: rt._source_columns(c, grid.columns) for c in grid.columns}
+    assembled = next(key for key, sources in by_sources.items() if len(sources) > 1)
+    source = by_sources[assembled][0].key
+    runs, work = tmp_path / "runs", tmp_path / "work"
+    for seed in range(3):
+        _finished_run(runs / "arch-grid" / "hopper-medium" / assembled / f"seed_{seed}")
+        _finished_run(work / "arch-grid" / "hopper-medium" / source / f"seed_{seed}")
+    with pytest.raises(rt.report.ReportError, match=f"keep {assembled}, assembled"):
+        rt.collect(str(work), str(runs), [grid])
+    assert not (runs / "arch-grid" / "hopper-medium" / source).exists()
+    for seed in range(3):  # re-assembled from the new source: both are collected
+        run = work / "arch-grid" / "hopper-medium" / assembled / f"seed_{seed}"
+        _finished_run(run)
+        (run / "eval.json").write_text('{"score_mean": 1.0}')  # not the committed run's bytes
+    assert len(rt.collect(str(work), str(runs), [grid])) == 2
+
+
 def test_missing_rejects_an_unknown_table_or_dataset(capsys):
     for flag in (["--table", "maze3d"], ["--dataset", "hopper-easy"]):
         with pytest.raises(SystemExit):

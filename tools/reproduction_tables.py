@@ -752,6 +752,18 @@ def collect(work_root: str, runs_dir: str, tables: Sequence[Table] = TABLES) -> 
                         f"{column.key} ({', '.join(stale)}) evaluated from another training "
                         f"than {source}'s cell: run the lines `--missing {work_root}` prints "
                         f"for it first; nothing was copied")
+                # A cell assembled from several columns' modules keeps no training log of its
+                # own: a committed one must be re-assembled with any retrained source.
+                sources = _source_columns(column, table.columns)
+                target = os.path.join(runs_dir, table.name, dataset, column.key)
+                if (len(sources) > 1 and column.key not in incoming and finished_seeds(target)
+                        and any(c.key in incoming for c in sources)):
+                    raise report.ReportError(
+                        f"collecting {work_root} would replace "
+                        f"{', '.join(c.key for c in sources if c.key in incoming)} of "
+                        f"{table.name}/{dataset} but keep {column.key}, assembled from the old "
+                        f"training: run the lines `--missing {work_root}` prints for it first; "
+                        f"nothing was copied")
     copied = []
     for table, dataset, column, source, target, seeds in plans:
         if os.path.isdir(target):
