@@ -846,7 +846,6 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
     for table in tables:
         if only_tables and table.name not in only_tables:
             continue
-        by_key = {c.key: c for c in table.columns}
         for dataset in table.datasets:
             if only_datasets and dataset not in only_datasets:
                 continue
@@ -875,6 +874,9 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
 
             sources_of = {c.key: _source_columns(c, table.columns) for c in table.columns}
             variants = [c for c in table.columns if sources_of[c.key]]
+            # Read once: the fixpoint below asks again at every pass.
+            stale = {c.key for c in variants if stale_variant_seeds(runs_dir, table, dataset, c)}
+            fresh = {c.key for c in table.columns if fresh_in_work(c)}
             # Trainings to run: every missing source-less cell, then (below) every source of a
             # variant that must run whose finished checkpoints work_root lacks.
             trained = {c.key for c in table.columns if not sources_of[c.key] and missing(c)
@@ -891,8 +893,8 @@ def missing_commands(work_root: str, runs_dir: str, tables: Sequence[Table] = TA
                     if column.key in needed or finished_in_work(column, checkpoints=False):
                         continue
                     sources = sources_of[column.key]
-                    if (missing(column) or stale_variant_seeds(runs_dir, table, dataset, column)
-                            or any(c.key in trained or fresh_in_work(c) for c in sources)):
+                    if (missing(column) or column.key in stale
+                            or any(c.key in trained or c.key in fresh for c in sources)):
                         needed.add(column.key)
                         changed = True
                         trained.update(c.key for c in sources if not finished_in_work(c))
@@ -1026,8 +1028,8 @@ def _minutes_entry(cell: dict) -> str | None:
             f"({', '.join(_short_device(d) for d in cell['devices']) or 'n/a'})")
 
 
-def _data_file(record: dict) -> str:
-    return f"{record['sha256']} ({record['episodes']:,} episodes)"
+def _data_file(record: dict, remark: str = "") -> str:
+    return f"{record['sha256']} ({record['episodes']:,} episodes{remark})"
 
 
 @functools.cache
@@ -1050,7 +1052,7 @@ def has_summary(record: dict) -> bool:
 
 
 def _data_entry(cell: dict) -> str:
-    entries = [_data_file(f) if has_summary(f) else _data_file(f)[:-1] + "; no summary)"
+    entries = [_data_file(f, "" if has_summary(f) else "; no summary")
                for f in cell["data_files"]]
     if cell["data_unrecorded"]:
         entries.append("not recorded" if not entries else
